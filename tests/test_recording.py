@@ -1,23 +1,25 @@
 """Rerun recordings: GET /api/runs/{id}/recording.rrd read back with rerun.chunk.RrdReader
-(entity names, row counts, exact values against the stored trajectory), the 404 and 409
-cases, and recording_rrd on a trajectory straight from solvers.closed_loop."""
+(entity names, row counts, exact values against the stored trajectory, the scene's shapes,
+transforms and paths), the 404 and 409 cases, and recording_rrd on a trajectory straight
+from solvers.closed_loop."""
 
 from __future__ import annotations
 
 import asyncio
 import math
 import re
-from collections import Counter
+from collections import Counter, defaultdict
 from pathlib import Path
 from typing import Any
 
 import httpx
+import numpy as np
 import pytest
 import rerun.chunk
 from conftest import wait_run
 
 from problems import library_path
-from server.views.recording import SOLVER_SERIES, application_id, recording_rrd
+from server.views.recording import SOLVER_SERIES, application_id, quaternion_xyzw, recording_rrd
 
 SUMMARY_LINE = re.compile(r"^(\S+)\s+rows=(\d+)\s+static=(True|False)\s+timelines=\[(.*?)\]\s+cols=\[(.*)\]$")
 
@@ -52,6 +54,40 @@ def column(store: rerun.chunk.ChunkStore, entity: str, component: str) -> dict[i
     return out
 
 
+def static_values(store: rerun.chunk.ChunkStore, entity: str) -> dict[str, Any]:
+    """{component: value} of a static entity, the last logged (static data may be logged
+    again, replacing it)."""
+    rows: list[tuple[bytes, str, Any]] = []
+    for chunk in store.stream():
+        if chunk.entity_path == entity and chunk.is_static:
+            d = chunk.to_record_batch().to_pydict()
+            ids = d.pop("rerun.controls.RowId")
+            rows += [(ids[i], comp, vals[i]) for comp, vals in d.items() for i in range(len(ids))]
+    return {comp: value for _, comp, value in sorted(rows, key=lambda r: r[0])}
+
+
+def contents(store: rerun.chunk.ChunkStore) -> dict[str, list[str]]:
+    """Every time-varying row of a store, as text ({entity: sorted rows}), to compare two
+    recordings whatever their chunking."""
+    out: dict[str, list[str]] = defaultdict(list)
+    for chunk in store.stream():
+        if chunk.is_static:
+            continue
+        d = chunk.to_record_batch().to_pydict()
+        d.pop("rerun.controls.RowId", None)
+        keys = sorted(d)
+        for i in range(len(d["step"])):
+            out[chunk.entity_path].append(repr([(k, d[k][i]) for k in keys]))
+    return {e: sorted(v) for e, v in out.items()}
+
+
+def scene_entities(traj: dict[str, Any]) -> set[str]:
+    """The time-varying scene entities: one per body, when the samples have poses."""
+    if not traj.get("poses"):
+        return set()
+    return {f"/scene/{b['name']}" for b in traj["problem"]["scene"]["bodies"]}
+
+
 def expected_scalar_entities(traj: dict[str, Any]) -> set[str]:
     names = traj["names"]
     out = {f"/states/{n}" for n in names["states"]}
@@ -71,8 +107,9 @@ def check_recording(path: Path, run: dict[str, Any], traj: dict[str, Any]) -> Co
         f"/predictions/inputs/{s}" for s in traj["names"]["inputs"]
     }
     text = {e for e in ("/events", "/changes", "/solver/status") if e in rows}
-    assert set(rows) == scalar | preds | text, set(rows) ^ (scalar | preds | text)
-    for entity in scalar | preds:
+    scene = scene_entities(traj)
+    assert set(rows) == scalar | preds | text | scene, set(rows) ^ (scalar | preds | text | scene)
+    for entity in scalar | preds | scene:
         assert rows[entity] == n, (entity, rows[entity], n)  # one row per sample
     assert "/run" in static and "/states/" + traj["names"]["states"][0] in static  # summary, series names
     # exact values against the trajectory
@@ -116,6 +153,19 @@ def test_recording_download(server, tmp_path: Path) -> None:
         "/info/primal_residual",
     } <= set(rows)
     assert "/events" not in rows  # a linear plant has no events
+    # the scene: the load disk (a cylinder turned by thetaL) and the mark on it
+    _, store, _, static = read_rrd(path)
+    assert {"/scene/load_disk", "/scene/mark"} <= set(rows) and "/scene/path/mark" in static
+    assert "/scene/path/load_disk" not in static  # it turns but does not move
+    assert static_values(store, "/scene/load_disk") == {
+        "Cylinders3D:lengths": [pytest.approx(0.05)],
+        "Cylinders3D:radii": [pytest.approx(0.2)],
+        "Cylinders3D:colors": [0x4C78A8FF],
+    }
+    pose = traj["poses"][30]["load_disk"]
+    (quat,) = column(store, "/scene/load_disk", "Transform3D:quaternion")[30]
+    assert quat == pytest.approx(quaternion_xyzw(*pose["rotation"]), abs=1e-6)
+    assert pose["rotation"][0] == traj["x"][30][traj["names"]["states"].index("thetaL")]
 
     r = httpx.get(f"{api}/runs/nope/recording.rrd", timeout=30)
     assert r.status_code == 404 and r.json()["error"] == "not_found" and "nope" in r.json()["detail"][0]["message"]
@@ -186,3 +236,25 @@ def test_recording_of_a_closed_loop_trajectory(tmp_path: Path) -> None:
     empty = {k: ([] if isinstance(v, list) else v) for k, v in traj.items()}
     path.write_bytes(recording_rrd(run, empty))
     assert read_rrd(path)[2] == Counter()
+
+
+def test_quaternion_is_rerun_xyzw_of_roll_pitch_yaw() -> None:
+    """R = Rz(yaw) Ry(pitch) Rx(roll) (solvers/scene.py) as rerun's (x, y, z, w)."""
+    from scipy.spatial.transform import Rotation
+
+    for rpy in ([0.0, 0.0, 0.0], [0.3, 0.0, 0.0], [0.0, 0.0, 1.2], [0.4, -1.1, 2.5], [math.pi, 0.5 * math.pi, 0.1]):
+        q = quaternion_xyzw(*rpy)
+        ref = Rotation.from_euler("xyz", rpy).as_quat()  # extrinsic x, y, z = Rz Ry Rx; (x, y, z, w)
+        assert q == pytest.approx(ref, abs=1e-12) or q == pytest.approx(-ref, abs=1e-12)
+        R = (
+            np.array(
+                [
+                    [math.cos(rpy[2]), -math.sin(rpy[2]), 0],
+                    [math.sin(rpy[2]), math.cos(rpy[2]), 0],
+                    [0, 0, 1],
+                ]
+            )
+            @ np.array([[math.cos(rpy[1]), 0, math.sin(rpy[1])], [0, 1, 0], [-math.sin(rpy[1]), 0, math.cos(rpy[1])]])
+            @ np.array([[1, 0, 0], [0, math.cos(rpy[0]), -math.sin(rpy[0])], [0, math.sin(rpy[0]), math.cos(rpy[0])]])
+        )
+        np.testing.assert_allclose(Rotation.from_quat(q).as_matrix(), R, atol=1e-12)

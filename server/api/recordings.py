@@ -4,7 +4,8 @@ The recording is built from the stored samples on request (a conversion, no solv
 work). The route is a plain ``def``, so FastAPI runs it in its thread pool and a large
 run (a 20 000-sample recording takes a fraction of a second) never blocks the event loop.
 A running run gives the samples stored so far, like GET /runs/{id}/trajectory; a run with
-no samples yet (queued, or failed before its first step) is a 409 ``conflict``.
+no samples yet (queued, or failed before its first step) is a 409 ``conflict``. The same
+entities can be followed live with ``mpc-studio rerun-live`` (server/views/rerun_live.py).
 """
 
 from __future__ import annotations
@@ -33,8 +34,9 @@ _UNSAFE = re.compile(r"[^A-Za-z0-9_.\-]")
 )
 def get_recording(run_id: str, service: ServiceDep) -> Response:
     """The run as a rerun recording: every signal as scalars on the ``step`` and
-    ``sim_time`` timelines, solver series, predictions and events (layout in
-    server/views/recording.py)."""
+    ``sim_time`` timelines, solver series, predictions, the scene's bodies (shapes and a
+    transform per sample) and events (layout in server/views/recording.py and
+    docs/recordings.md)."""
     run = _run_or_404(service, run_id)
     samples = service.store.read_samples(run_id)
     if not samples:
