@@ -1,4 +1,4 @@
-"""The ``mpc-studio`` command line: validate, run, qp.
+"""The ``mpc-studio`` command line: validate, run, qp, serve, rerun-live.
 
 PROBLEM is a .toml/.json file or a library reference ``name[:variant]``. Bad input (an
 invalid problem, an unknown override path, an unreadable file) prints what is wrong, with
@@ -210,6 +210,46 @@ def cmd_serve(args: argparse.Namespace) -> int:
     return 0
 
 
+def _port(text: str) -> int:
+    try:
+        port = int(text)
+    except ValueError:
+        port = -1
+    if not 1 <= port <= 65535:
+        raise argparse.ArgumentTypeError(f"expected a port number 1-65535, got {text!r}")
+    return port
+
+
+def _server_url(text: str) -> str:
+    from urllib.parse import urlsplit
+
+    parts = urlsplit(text)
+    if parts.scheme not in ("http", "https") or not parts.netloc:
+        raise argparse.ArgumentTypeError(f"expected http://host:port or https://host:port, got {text!r}")
+    return text.rstrip("/")
+
+
+def cmd_rerun_live(args: argparse.Namespace) -> int:
+    from server.views.rerun_live import LiveError, run_live
+
+    if args.save is None and args.web_port == args.grpc_port:
+        print(f"error: --web-port and --grpc-port are both {args.web_port}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    try:
+        run_live(
+            args.run_id,
+            server=args.server,
+            token=args.token if args.token is not None else os.environ.get("MPC_STUDIO_TOKEN", ""),
+            web_port=args.web_port,
+            grpc_port=args.grpc_port,
+            save=Path(args.save) if args.save is not None else None,
+        )
+    except LiveError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(
         prog="mpc-studio", description="MPC Studio: design, simulate and export MPC controllers"
@@ -242,6 +282,26 @@ def build_parser() -> argparse.ArgumentParser:
     sv.add_argument("--workers", type=int)
     sv.add_argument("--log-level", default="info")
     sv.set_defaults(func=cmd_serve)
+    from server.views.rerun_live import DEFAULT_GRPC_PORT, DEFAULT_SERVER, DEFAULT_WEB_PORT
+
+    rl = sub.add_parser(
+        "rerun-live",
+        help="follow a run live in a rerun web viewer (opt-in: binds all interfaces, the viewer page "
+        "makes external requests; see docs/recordings.md)",
+    )
+    rl.add_argument("run_id", metavar="RUN_ID")
+    rl.add_argument("--server", type=_server_url, default=DEFAULT_SERVER, help=f"studio URL (default {DEFAULT_SERVER})")
+    rl.add_argument("--token", help="the server's token (default: MPC_STUDIO_TOKEN)")
+    rl.add_argument(
+        "--web-port", type=_port, default=DEFAULT_WEB_PORT, help=f"web viewer port (default {DEFAULT_WEB_PORT})"
+    )
+    rl.add_argument(
+        "--grpc-port", type=_port, default=DEFAULT_GRPC_PORT, help=f"rerun gRPC port (default {DEFAULT_GRPC_PORT})"
+    )
+    rl.add_argument(
+        "--save", metavar="FILE.rrd", help="write the live recording to a file instead (no viewer, no port)"
+    )
+    rl.set_defaults(func=cmd_rerun_live)
     return ap
 
 

@@ -1,13 +1,15 @@
 """Rerun recordings: GET /api/runs/{id}/recording.rrd read back with rerun.chunk.RrdReader
 (entity names, row counts, exact values against the stored trajectory, the scene's shapes,
-transforms and paths), the 404 and 409 cases, and recording_rrd on a trajectory straight
-from solvers.closed_loop."""
+transforms and paths), the 404 and 409 cases, recording_rrd on a trajectory straight from
+solvers.closed_loop, and the live logger (``mpc-studio rerun-live``) against the download."""
 
 from __future__ import annotations
 
 import asyncio
 import math
 import re
+import subprocess
+import sys
 from collections import Counter, defaultdict
 from pathlib import Path
 from typing import Any
@@ -16,7 +18,7 @@ import httpx
 import numpy as np
 import pytest
 import rerun.chunk
-from conftest import wait_run
+from conftest import ROOT, free_port, read_stream, wait_run
 
 from problems import library_path
 from server.views.recording import SOLVER_SERIES, application_id, quaternion_xyzw, recording_rrd
@@ -258,3 +260,223 @@ def test_quaternion_is_rerun_xyzw_of_roll_pitch_yaw() -> None:
             @ np.array([[1, 0, 0], [0, math.cos(rpy[0]), -math.sin(rpy[0])], [0, math.sin(rpy[0]), math.cos(rpy[0])]])
         )
         np.testing.assert_allclose(Rotation.from_quat(q).as_matrix(), R, atol=1e-12)
+
+
+def f32(values: Any) -> list[Any]:
+    return np.asarray(values, dtype=np.float32).tolist()
+
+
+def check_cartpole_scene(path: Path, traj: dict[str, Any]) -> None:
+    """The cart-pole's scene against the stored poses: shapes, one transform per sample,
+    the exact (float32) translations, the pole's strips and the paths."""
+    n = len(traj["t"])
+    _, store, rows, static = read_rrd(path)
+    bodies = {"/scene/rail", "/scene/cart", "/scene/pole", "/scene/tip"}
+    assert {e for e in rows if e.startswith("/scene")} == bodies
+    assert {e for e in static if e.startswith("/scene")} == bodies | {"/scene", "/scene/path/cart", "/scene/path/tip"}
+    assert all(rows[e] == n for e in bodies)
+    assert static_values(store, "/scene/cart") == {
+        "Boxes3D:half_sizes": [f32([0.15, 0.1, 0.05])],
+        "Boxes3D:colors": [0x4C78A8FF],
+    }
+    assert static_values(store, "/scene/tip")["Ellipsoids3D:half_sizes"] == [f32([0.05] * 3)]
+    assert static_values(store, "/scene/pole") == {
+        "LineStrips3D:colors": [0xE45756FF],
+        "LineStrips3D:radii": [f32(0.01)],
+    }
+    poses = traj["poses"]
+    cart = column(store, "/scene/cart", "Transform3D:translation")
+    assert sorted(cart) == traj["k"]
+    for k in (0, n // 2, n - 1):
+        assert cart[k] == [f32(poses[k]["cart"]["position"])]
+        assert column(store, "/scene/tip", "Transform3D:translation")[k] == [f32(poses[k]["tip"]["position"])]
+        assert column(store, "/scene/pole", "LineStrips3D:strips")[k] == [f32(poses[k]["pole"]["points"])]
+    assert poses[n // 2]["cart"]["position"][0] == traj["x"][n // 2][0]  # the cart is at p
+    assert column(store, "/scene/cart", "Transform3D:quaternion")[n - 1] == [[0.0, 0.0, 0.0, 1.0]]
+    assert column(store, "/scene/rail", "Transform3D:translation")[3] == [f32([0, 0, -0.06])]
+    assert static_values(store, "/scene/path/tip")["LineStrips3D:strips"] == [
+        f32([p["tip"]["position"] for p in poses])
+    ]
+
+
+def test_cartpole_scene_and_live_logger_equal_the_download(server, tmp_path: Path) -> None:
+    """A cart-pole run, followed live two ways while it runs: ``mpc-studio rerun-live
+    --save`` (a subprocess with its own WebSocket) and the LiveLogger fed the messages of
+    read_stream; both files have the download's entities, rows and values."""
+    from server.views.recording import new_stream
+    from server.views.rerun_live import LiveLogger
+
+    api = f"{server.url}/api"
+    r = httpx.post(f"{api}/runs", json={"problem": "cartpole"}, timeout=30)
+    assert r.status_code == 202, r.text
+    run_id = r.json()["id"]
+    cli_file = tmp_path / "cli.rrd"
+    cli = subprocess.Popen(
+        [sys.executable, "-m", "server.cli", "rerun-live", run_id, "--server", server.url, "--save", str(cli_file)],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        run0 = httpx.get(f"{api}/runs/{run_id}", timeout=30).json()
+        rec = new_stream(run0)
+        live_file = tmp_path / "live.rrd"
+        rec.save(str(live_file))
+        live = LiveLogger(rec, run0, fetch_run=lambda: httpx.get(f"{api}/runs/{run_id}", timeout=30).json())
+        messages = asyncio.run(read_stream(server.ws_url, run_id, on_message=live.handle))
+        rec.flush()
+        rec.disconnect()
+        out, err = cli.communicate(timeout=120)
+    finally:
+        if cli.poll() is None:
+            cli.kill()
+            cli.wait(10)
+    assert cli.returncode == 0, err
+    assert f"run {run_id} succeeded: 100 samples logged" in out and "Traceback" not in err
+    assert live.ended and run0["status"] in ("queued", "running")  # followed from the start
+    assert sum(m["type"] == "samples" for m in messages) > 1  # more than one batch
+
+    run = httpx.get(f"{api}/runs/{run_id}", timeout=30).json()
+    traj = httpx.get(f"{api}/runs/{run_id}/trajectory", timeout=30).json()
+    download = tmp_path / "download.rrd"
+    download.write_bytes(httpx.get(f"{api}/runs/{run_id}/recording.rrd", timeout=60).content)
+    assert len(traj["t"]) == 100 and traj["poses"] is not None
+    rows = check_recording(download, run, traj)
+    check_cartpole_scene(download, traj)
+    _, store, _, static = read_rrd(download)
+    want = contents(store)
+    doc = static_values(store, "/run")
+    assert "succeeded" in doc["TextDocument:text"][0] and "100 samples" in doc["TextDocument:text"][0]
+    for path in (live_file, cli_file):
+        entry, other, other_rows, other_static = read_rrd(path)
+        assert entry.application_id == application_id(run) and entry.recording_id == run_id
+        assert other_rows == rows and other_static == static, path
+        assert contents(other) == want, path
+        assert static_values(other, "/run") == doc  # the final status, metrics and sample count
+        assert static_values(other, "/scene/path/tip") == static_values(store, "/scene/path/tip")
+
+
+def test_live_logger_batches_equal_one_recording(tmp_path: Path) -> None:
+    """Offline: the samples of a closed loop fed as stream messages with a repeated seam, a
+    solver info key that first appears late (NaN rows before it), changes before and after
+    the first samples and an end message give the recording_rrd file's rows and values."""
+    from server.api.runs import assemble
+    from server.views.recording import new_stream
+    from server.views.rerun_live import LiveLogger
+    from solvers import apply_overrides, closed_loop, load_problem
+
+    problem = apply_overrides(load_problem(library_path("dc_servo")), {"simulation.duration": 2.0})
+    traj = closed_loop(problem).to_dict()
+    n = len(traj["t"])
+    samples = []
+    for i in range(n):
+        s = {
+            key: traj[key][i]
+            for key in (
+                "t",
+                "x",
+                "y",
+                "meas",
+                "u",
+                "ref",
+                "md",
+                "status",
+                "iterations",
+                "solve_time_s",
+                "cost",
+                "predicted_x",
+                "predicted_u",
+                "poses",
+                "events",
+            )
+        }
+        s["k"] = i
+        s["info"] = {key: vals[i] for key, vals in traj["info"].items() if key != "slack_max" or i >= 9}
+        samples.append(s)
+    changes = [
+        {"type": "change", "k": 0, "t": 0.0, "overrides": {"controller.weights.inputs": [0.1]}, "result": {}},
+        {
+            "type": "change",
+            "k": 12,
+            "t": traj["t"][12],
+            "overrides": {"controller.weights.input_rates": [0.5]},
+            "result": {},
+        },
+    ]
+    info = {key: traj[key] for key in ("mode", "ts", "names", "units")}
+    run = {
+        "id": "live-1",
+        "problem_name": "dc_servo",
+        "status": "running",
+        "info": info,
+        "problem": traj["problem"],
+        "changes": [],
+    }
+    final = {
+        **run,
+        "status": "succeeded",
+        "metrics": {"cost": 2.0},
+        "changes": [{k: c[k] for k in ("k", "t", "overrides")} for c in changes],
+    }
+
+    expected = tmp_path / "expected.rrd"
+    expected.write_bytes(recording_rrd(final, assemble(final, samples)))
+    rec = new_stream(run)
+    got = tmp_path / "live.rrd"
+    rec.save(str(got))
+    live = LiveLogger(rec, run)
+    messages = [
+        changes[0],
+        {"type": "samples", "samples": samples[:6]},
+        {"type": "samples", "samples": samples[4:13]},  # the seam: k 4, 5 again
+        changes[1],
+        {"type": "samples", "samples": samples[13:]},
+        {"type": "end", "status": "succeeded", "error": None, "metrics": {"cost": 2.0}, "x_final": None},
+    ]
+    assert [live.handle(m) for m in messages] == [False] * 5 + [True]
+    rec.flush()
+    rec.disconnect()
+    _, want_store, want_rows, want_static = read_rrd(expected)
+    _, got_store, got_rows, got_static = read_rrd(got)
+    assert got_rows == want_rows and got_static == want_static
+    assert want_rows["/info/slack_max"] == n and want_rows["/changes"] == 2 and want_rows["/scene/mark"] == n
+    assert contents(got_store) == contents(want_store)
+    assert static_values(got_store, "/run") == static_values(want_store, "/run")
+    assert math.isnan(column(got_store, "/info/slack_max", "Scalars:scalars")[3][0])
+
+
+@pytest.mark.parametrize(
+    "args, needle",
+    [
+        (["--web-port", "0"], "--web-port: expected a port number 1-65535, got '0'"),
+        (["--grpc-port", "http"], "--grpc-port: expected a port number 1-65535"),
+        (["--server", "localhost:8000"], "--server: expected http://host:port"),
+        (["--web-port", "9100", "--grpc-port", "9100"], "--web-port and --grpc-port are both 9100"),
+        (["--server", "http://127.0.0.1:{free}"], "cannot reach http://127.0.0.1:"),
+    ],
+)
+def test_rerun_live_bad_input_exits_2(args: list[str], needle: str, tmp_path: Path) -> None:
+    args = [a.replace("{free}", str(free_port())) for a in args]
+    r = subprocess.run(
+        [sys.executable, "-m", "server.cli", "rerun-live", "some-run", *args],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert r.returncode == 2, (r.stdout, r.stderr)
+    assert needle in r.stderr and "Traceback" not in r.stderr
+
+
+def test_rerun_live_unknown_run_exits_2(server) -> None:
+    """The run record is read before any port opens: a wrong id is a message and exit 2."""
+    r = subprocess.run(
+        [sys.executable, "-m", "server.cli", "rerun-live", "nope", "--server", server.url],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert r.returncode == 2 and f"no run 'nope' on {server.url}" in r.stderr, r.stderr
+    assert "rerun viewer" not in r.stdout
