@@ -298,7 +298,7 @@ export function mountAnalyses(root, ctx) {
       texttemplate: cells <= 100 ? "%{text}" : undefined,
       textfont: { size: 10 },
       hovertemplate: `${m.key}[%{y}, %{x}] = %{customdata:.6g}<extra></extra>`,
-      colorbar: { title: { text: logBox.checked ? "sign·log" : m.key, side: "right" }, thickness: 12 },
+      colorbar: { title: { text: logBox.checked ? "sign·log" : "" }, thickness: 12 },
     }], {
       title: { text: `${m.key}: ${m.what}`, font: { size: 13 }, x: 0.01, xanchor: "left" },
       margin: { t: 30, r: 16, b: 90, l: 110 },

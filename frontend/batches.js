@@ -129,9 +129,13 @@ export function mountBatches(root, ctx) {
     rowsBox, datalist,
     el("div", { class: "row" }, addBtn),
     randomOpts,
+    el("p", { class: "hint small grid-only" },
+      "Values are comma-separated; each may be JSON (a list such as [0.1, 0] for a whole weight vector). ",
+      "Every combination of the paths' values is one member."),
+    el("p", { class: "hint small random-only" },
+      "Each member draws every path uniformly from [low, high] (log-uniformly when ticked); the seed makes the draw repeatable."),
     el("p", { class: "hint small" },
-      "Grid values are comma-separated; each may be JSON (a list such as [0.1, 0] for a whole weight vector). ",
-      "Paths are the override paths of docs/problem-format.md; the form's edits apply to every member."),
+      "Paths are the override paths of docs/problem-format.md; the Tune form's edits apply to every member."),
     el("div", { class: "row actions" }, launchBtn, cancelBtn, countEl),
     errorsEl);
 
@@ -155,7 +159,7 @@ export function mountBatches(root, ctx) {
     el("div", { class: "progress-row" }, progress, progressText),
     emptyNote,
     el("div", { class: "table-wrap" }, table));
-  const plotCard = el("section", { class: "card batch-plot" },
+  const plotCard = el("section", { class: "card batch-plot", hidden: true },
     el("div", { class: "row spread" },
       el("h3", {}, "Scatter"),
       el("div", { class: "row" }, el("label", {}, "x ", xSel), el("label", {}, "y ", ySel))),
@@ -290,14 +294,14 @@ export function mountBatches(root, ctx) {
     if (sweep.type === "grid") {
       const paths = Object.keys(sweep.grid);
       members = (i) => {  // member i of the Cartesian product, as the server builds it
-        const o = {};
+        const pick = [];
         let k = i;
         for (let j = paths.length - 1; j >= 0; j--) {
           const vals = sweep.grid[paths[j]];
-          o[paths[j]] = vals[k % vals.length];
+          pick[j] = vals[k % vals.length];
           k = Math.floor(k / vals.length);
         }
-        return o;
+        return Object.fromEntries(paths.map((p, j) => [p, pick[j]]));
       };
     }
     for (const d of detail) {
@@ -407,6 +411,7 @@ export function mountBatches(root, ctx) {
     const columns = displayColumns(b.table.columns, b);
     window.studioBatches = { batch: b, table: b.table, scatter: window.studioBatches.scatter };
     emptyNote.hidden = rows.length > 0;
+    plotCard.hidden = false;
     const allBox = el("input", { type: "checkbox", "aria-label": "select all", title: "select all" });
     const ids = rows.map((r) => r.id);
     allBox.checked = ids.length > 0 && ids.every((id) => state.selected.has(id));

@@ -127,6 +127,56 @@ def test_batch_sweep_progress_table_scatter_and_field_errors(server, guarded) ->
     ]
     assert page.is_enabled("#batch-overlay") and "1 selected" in page.inner_text("#batch-overlay")
     assert page.is_disabled("#batch-cancel")
+    # overlay two members in the Tune tab's plots (ctx.overlay): the page switches to Tune
+    other = next(r for r in api_rows if r["id"] != best["id"])
+    page.check(f"#batch-table tbody tr[data-id='{other['id']}'] input[type=checkbox]")
+    assert "2 selected" in page.inner_text("#batch-overlay")
+    page.click("#batch-overlay")
+    page.wait_for_selector("#tab-tune", state="visible")
+    page.wait_for_function(
+        "ids => window.studio && ids.every(id => [window.studio.run, ...window.studio.overlays.map(o => o.id)].includes(id))",
+        arg=[best["id"], other["id"]],
+        timeout=30_000,
+    )
+
+
+def test_random_sweep_errors_and_cancel(server, guarded) -> None:
+    page = open_studio(guarded, server)
+    tab(page, "batches")
+    page.select_option("#batch-mode", "random")
+    row = "#batch-rows .sweep-row:first-child"
+    assert page.is_visible(f"{row} input.low") and page.is_hidden(f"{row} input.values")
+    page.fill(f"{row} input.path", "simulation.duration")
+    # low > high: the server's error sits next to the range
+    page.fill(f"{row} input.low", "3000")
+    page.fill(f"{row} input.high", "2000")
+    page.fill("#batch-samples", "4")
+    page.fill("#batch-seed", "7")
+    assert page.inner_text("#batch-count") == "4 members"
+    page.click("#batch-launch")
+    page.wait_for_selector(f"{row}.invalid .field-error:not(:empty)")
+    assert "low (3000) is greater than high (2000)" in page.inner_text(f"{row} .field-error")
+    # long members (2000 s or more of dc_servo at 10 Hz), cancelled
+    page.fill(f"{row} input.low", "2000")
+    page.fill(f"{row} input.high", "3000")
+    page.click("#batch-launch")
+    page.wait_for_selector("#batch-table tbody tr", timeout=30_000)
+    page.wait_for_selector("#batch-cancel:enabled")
+    page.click("#batch-cancel")
+    page.wait_for_selector("#batch-progress[data-state='partial']", timeout=60_000)
+    batch = wait_batch(server.url, page.get_attribute("#batches", "data-batch"))
+    assert batch["counts"].get("cancelled", 0) >= 2 and batch["size"] == 4
+    assert batch["sweep"] == {
+        "type": "random",
+        "ranges": {"simulation.duration": [2000.0, 3000.0]},
+        "samples": 4,
+        "seed": 7,
+        "log": [],
+    }
+    durations = [r["simulation.duration"] for r in batch["table"]["rows"]]
+    assert all(2000 <= d <= 3000 for d in durations) and len(set(durations)) == 4
+    assert table_from_page(page) == batch["table"]["rows"]
+    assert "cancelled" in page.inner_text("#batch-progress-text") and page.is_disabled("#batch-cancel")
 
 
 def _s_magnitude_db(omega: np.ndarray) -> np.ndarray:
