@@ -23,13 +23,14 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from solvers import ProblemError
 
-from .api import analyses, batches, problems, recordings, runs, stream
+from .api import analyses, batches, problems, recordings, runs, stream, viewer
 from .api.auth import TokenAuth, require_token
 from .api.schemas import STREAM_MESSAGES
 from .config import Settings
 from .service import RunService
 from .store import Store
 from .streams import Hub
+from .views.viewer import Viewer
 
 log = logging.getLogger("mpc_studio")
 
@@ -140,16 +141,22 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         service = RunService(settings, store, Hub())
         app.state.service = service
         service.start()
+        app.state.viewer = Viewer(settings, service)  # the viser 3-D view, loopback only
+        try:
+            app.state.viewer.start()
+        except Exception:
+            log.exception("viser did not start: the 3-D view is disabled")
         try:
             yield
         finally:
+            app.state.viewer.stop()
             service.stop()
             store.close()
 
     app = FastAPI(title="MPC Studio", version="0.1.0", description=DESCRIPTION, lifespan=lifespan, docs_url="/docs", openapi_url="/openapi.json")
     app.state.settings = settings
     deps = [Depends(require_token)]
-    for r in (problems.router, runs.router, batches.router, analyses.router, recordings.router):
+    for r in (problems.router, runs.router, batches.router, analyses.router, recordings.router, viewer.router):
         app.include_router(r, prefix="/api", dependencies=deps)
     app.include_router(stream.router, prefix="/api")
 

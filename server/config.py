@@ -33,7 +33,8 @@ class Settings(BaseSettings):
     workers: int = Field(default_factory=lambda: os.cpu_count() or 1, ge=1, le=256)
     host: str = "127.0.0.1"
     port: int = Field(8000, ge=0, le=65535)
-    viser_port: int = Field(8080, ge=0, le=65535)
+    viser: bool = Field(True, description="Run the viser 3-D view server (loopback only) inside the API process.")
+    viser_port: int = Field(8080, ge=0, le=65535, description="viser's loopback port; 0: a free port the OS picks.")
     token: str = Field("", description="Bearer token; required when binding a non-loopback host.")
     max_states: int = Field(200, ge=1)
     max_horizon: int = Field(2000, ge=1)

@@ -46,6 +46,7 @@ class ServerProcess:
     def env(self) -> dict[str, str]:
         env = {k: v for k, v in os.environ.items() if not k.startswith("MPC_STUDIO_")}
         env.update({"MPC_STUDIO_DATA_DIR": str(self.data_dir), "MPC_STUDIO_WORKERS": "2", "MPC_STUDIO_HOST": self.host, "MPC_STUDIO_PORT": str(self.port)})
+        env["MPC_STUDIO_VISER_PORT"] = "0"  # viser on a free loopback port: servers started together never collide
         env.update(self.extra_env)
         return env
 
