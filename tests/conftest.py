@@ -207,3 +207,78 @@ def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[ServerProcess]:
     s = ServerProcess(tmp_path_factory.mktemp("server") / "data").start()
     yield s
     s.stop()
+
+
+# --- the browser: Debian's chromium driven by Playwright (never `playwright install`) ---
+CHROMIUM = "/usr/bin/chromium"
+CHROMIUM_ARGS = [
+    "--headless",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--no-first-run",
+]
+LOOPBACK = ("127.0.0.1", "localhost")
+
+
+@pytest.fixture(scope="module")
+def browser() -> Iterator[Any]:
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as p:
+        b = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
+        yield b
+        b.close()
+
+
+class GuardedPage:
+    """A page whose requests to any non-loopback host are aborted and recorded
+    (``external``), with page errors recorded (``errors``); ``check()`` asserts both are
+    empty."""
+
+    def __init__(self, browser: Any, viewport: dict[str, int] | None = None, **context: Any) -> None:
+        from urllib.parse import urlparse
+
+        self.context = browser.new_context(viewport=viewport or {"width": 1400, "height": 900}, **context)
+        self.page = self.context.new_page()
+        self.external: list[str] = []
+        self.errors: list[str] = []
+
+        def guard(route: Any) -> None:
+            if urlparse(route.request.url).hostname in LOOPBACK:
+                route.continue_()
+            else:
+                self.external.append(route.request.url)
+                route.abort()
+
+        self.context.route("**/*", guard)
+        self.page.on("pageerror", lambda e: self.errors.append(str(e)))
+
+    def check(self) -> None:
+        assert self.external == [], f"the page tried non-loopback requests: {self.external}"
+        assert self.errors == [], f"page errors: {self.errors}"
+
+    def close(self) -> None:
+        self.context.close()
+
+
+@pytest.fixture
+def guarded(browser: Any) -> Iterator[Callable[..., GuardedPage]]:
+    """Factory of GuardedPage objects; each is checked (no external request, no page error)
+    and closed at teardown."""
+    made: list[GuardedPage] = []
+
+    def factory(**kw: Any) -> GuardedPage:
+        g = GuardedPage(browser, **kw)
+        made.append(g)
+        return g
+
+    yield factory
+    try:
+        for g in made:
+            g.check()
+    finally:
+        for g in made:
+            g.close()
