@@ -216,6 +216,7 @@ class Viewer:
         self._follow = True
         self._speed = 1.0
         self._gui: dict[str, Any] = {}
+        self._tick_failed = False
 
     # ------------------------------------------------------------------ lifecycle
     @property
@@ -533,7 +534,6 @@ class Viewer:
             return
         index = min(max(index, 0), len(sh.frames) - 1)
         f = sh.frames[index]
-        sh.index = index
         with self.server.atomic():
             for b in sh.bodies:
                 pose = f.poses.get(b["name"])
@@ -564,6 +564,7 @@ class Viewer:
                 h.visible = True
                 keep.add(node)
             self._hide("/reference/", keep)
+        sh.index = index  # only once every node shows it (a failed render is retried)
 
     def _update_paths(self, sh: _Show) -> None:
         """The bodies' paths and the reference paths over the samples received (under the lock)."""
@@ -605,8 +606,10 @@ class Viewer:
             dt, last = now - last, now
             try:
                 self._tick(dt, now)
-            except Exception:  # a client racing a removal, ...: the next tick retries
-                log.exception("viewer tick failed")
+            except Exception:  # the next tick retries; the traceback once
+                if not self._tick_failed:
+                    log.exception("viewer: playback tick failed")
+                self._tick_failed = True
 
     def _tick(self, dt: float, now: float) -> None:
         with self._lock:
@@ -628,9 +631,10 @@ class Viewer:
             changed = target != sh.index
             if changed:
                 self._render(target)
-            if sh.dirty_paths and now - sh.last_paths > 0.25:
+            fresh = sh.dirty_paths and now - sh.last_paths > 0.25
+            if fresh:  # new samples: the paths and the slider's range (at most 4 times a second)
                 self._update_paths(sh)
-            if changed or not self._playing:
+            if changed or fresh:
                 self._sync_gui()
 
     # ------------------------------------------------------------------ read-outs
