@@ -6,7 +6,7 @@
 // server (/vendor/plotly.min.js).
 //
 // For tests and benchmarks the page exposes `window.studio` (see expose()); `?points=N` sets
-// the display decimation (default 2000 points per trace), `?points=0` turns it off.
+// the display decimation (default 1500 points per trace), `?points=0` turns it off.
 
 import { $, api, postJSON, el, fmt, PLOT_CONFIG, COLORS } from "./api.js";
 import { ProblemForm, signalNames } from "./form.js";
@@ -15,8 +15,9 @@ import { mountBatches } from "./batches.js";
 import { mountAnalyses } from "./analyses.js";
 
 const query = new URLSearchParams(location.search);
-const POINTS = query.get("points") === "0" ? Infinity : Number(query.get("points") || 2000);
-const ROW_PX = 150;
+const POINTS = query.get("points") === "0" ? Infinity : Number(query.get("points") || 1500);
+// row height of the stacked plots: shorter rows when a problem has many signals
+const rowPx = (n) => (n <= 4 ? 150 : n <= 8 ? 120 : 95);
 const DONE = new Set(["succeeded", "failed", "cancelled", "interrupted", "timeout"]);
 
 const state = {
@@ -90,7 +91,8 @@ class RunView {
 
   get label() {
     const p = this.problem ? this.problem.name : "run";
-    return `${p} · ${this.id.slice(0, 6)}`;
+    const solver = solverOf(this.problem);
+    return `${p}${solver ? ` (${solver})` : ""} · ${this.id.slice(0, 6)}`;
   }
 
   absorb(run) {
@@ -266,7 +268,11 @@ async function loadLibrary() {
   document.body.dataset.ready = "1";
 }
 
+let picking = 0;
 async function pickLibrary(name, variant) {
+  const ref = variant ? `${name}:${variant}` : name;
+  if (ref === state.ref && !state.inline) return; // already shown (a select fires change on the same value only when scripted)
+  const token = ++picking;
   const entry = state.problems.find((p) => p.name === name);
   const vsel = $("variant");
   if (!variant) {
@@ -275,8 +281,9 @@ async function pickLibrary(name, variant) {
   vsel.value = variant;
   vsel.disabled = !entry || !entry.variants.length;
   const problem = await api(`/problems/${encodeURIComponent(name)}`);
+  if (token !== picking) return; // a later pick won
   if (variant) for (const [path, value] of Object.entries(problem.variants[variant] || {})) setPath(problem, path, clone(value));
-  state.ref = variant ? `${name}:${variant}` : name;
+  state.ref = ref;
   state.inline = null;
   setProblem(problem);
 }
@@ -284,7 +291,10 @@ async function pickLibrary(name, variant) {
 function setProblem(problem) {
   state.base = problem;
   state.overrides = {};
-  $("description").replaceChildren(el("strong", {}, problem.title || problem.name), el("br"), problem.description || "", problem.source ? el("small", { class: "source" }, `Source: ${problem.source}`) : null);
+  const desc = $("description");
+  desc.classList.remove("open");
+  const more = el("button", { type: "button", class: "more", onclick: () => { desc.classList.toggle("open"); more.textContent = desc.classList.contains("open") ? "less" : "more"; } }, "more");
+  desc.replaceChildren(el("strong", {}, problem.title || problem.name), el("span", { class: "text" }, problem.description || ""), (problem.description || "").length > 220 ? more : null, problem.source ? el("small", { class: "source" }, `Source: ${problem.source}`) : null);
   state.form = new ProblemForm($("form"), state.schema, problem, onFieldChange);
   $("form-errors").replaceChildren();
   buttons();
@@ -347,7 +357,7 @@ function layoutSpec(view) {
     { kind: "iterations", name: "iterations", title: "iterations" },
   ];
   const states = (names.states || []).map((name, i) => ({ kind: "x", i, name, title: withUnit(name, us[i]) }));
-  return { main, detail, states, problem };
+  return { main, detail, states, problem, stateNames: names.states || [] };
 }
 
 // per-step bound violation of the outputs and inputs (display only)
@@ -386,11 +396,54 @@ function predictionOf(view, j, row, spec) {
   const ts = view.ts || (spec.problem.controller || {}).ts || 1;
   if (row.kind === "u" && s.predicted_u) return { t: s.predicted_u.map((_, i) => s.t + i * ts), v: s.predicted_u.map((u) => u[row.i]) };
   if (row.kind === "x" && s.predicted_x) return { t: s.predicted_x.map((_, i) => s.t + i * ts), v: s.predicted_x.map((x) => x[row.i]) };
+  const si = row.kind === "y" && s.predicted_x ? spec.stateNames.indexOf(row.name) : -1;
+  if (si >= 0 && spec.problem.kind !== "linear") return { t: s.predicted_x.map((_, i) => s.t + i * ts), v: s.predicted_x.map((x) => x[si]) };
   const C = spec.problem.kind === "linear" && spec.problem.model && spec.problem.model.C;
   if (row.kind === "y" && s.predicted_x && C && C[row.i] && C[row.i].length === s.predicted_x[0].length) {
     return { t: s.predicted_x.map((_, i) => s.t + i * ts), v: s.predicted_x.map((x) => C[row.i].reduce((a, c, n) => a + c * x[n], 0)) };
   }
   return null;
+}
+
+// where each figure keeps its prediction traces: a hover restyles only those
+const predicted = new Map();
+
+function predictionTraces(cur, rows, spec) {
+  const j = state.hoverK !== null ? Math.min(state.hoverK, cur.samples.length - 1) : cur.samples.length - 1;
+  const out = [];
+  rows.forEach((row, r) => {
+    const p = predictionOf(cur, j, row, spec);
+    if (!p) return;
+    out.push({
+      x: p.t, y: p.v, yaxis: axisName(r), type: "scatter", mode: "lines+markers", name: `prediction at t = ${fmt(cur.samples[j].t)} s`,
+      legendgroup: "prediction", showlegend: out.length === 0,
+      line: { color: "#ff7f0e", width: 1.5, shape: row.kind === "u" ? "hv" : "linear" }, marker: { size: 3 }, meta: { run: cur.id, signal: row.name, kind: "prediction", k: cur.samples[j].k },
+      hoverinfo: "skip",
+    });
+  });
+  return out;
+}
+
+// a hover moved to another step: restyle the prediction traces in place when nothing else
+// changed since the last full redraw (else redraw everything)
+function redrawPredictions() {
+  const cur = state.current;
+  const views = [cur, ...state.overlays].filter(Boolean);
+  const spec = layoutSpec(cur);
+  const rowsOf = { "plot-main": spec.main, "plot-detail": spec.detail, "plot-states": spec.states };
+  const jobs = [];
+  for (const [div, rows] of Object.entries(rowsOf)) {
+    if (div === "plot-states" && !$("states-box").open) continue;
+    const p = predicted.get(div);
+    if (!p || !cur || p.samples !== cur.samples.length || p.runs !== views.map((v) => v.id).join(",")) return redraw();
+    const tr = predictionTraces(cur, rows, spec);
+    if (tr.length !== p.count) return redraw();
+    if (!tr.length) continue;
+    const idx = tr.map((_, i) => p.first + i);
+    jobs.push(Plotly.restyle(div, { x: tr.map((t) => t.x), y: tr.map((t) => t.y), name: tr.map((t) => t.name), meta: tr.map((t) => t.meta) }, idx));
+  }
+  expose();
+  return Promise.all(jobs);
 }
 
 function axisName(i) { return i === 0 ? "y" : `y${i + 1}`; }
@@ -403,7 +456,7 @@ function figure(div, rows, views, spec, title) {
   const h = (1 - gap * (n - 1)) / Math.max(n, 1);
   const layout = {
     title: { text: title, font: { size: 14 }, x: 0, xanchor: "left" },
-    height: Math.max(220, ROW_PX * n + 90),
+    height: Math.max(220, rowPx(n) * n + 90),
     margin: { t: 40, r: 24, b: 40, l: 72 },
     xaxis: { title: { text: "t [s]" }, anchor: axisName(n - 1), showspikes: true, spikemode: "across", spikethickness: 1 },
     hovermode: "x",
@@ -458,24 +511,27 @@ function figure(div, rows, views, spec, title) {
   // the predictions at the hovered (or latest) step of the run shown
   const cur = views[0];
   if (cur && cur.samples.length) {
-    const j = state.hoverK !== null ? Math.min(state.hoverK, cur.samples.length - 1) : cur.samples.length - 1;
-    rows.forEach((row, r) => {
-      const p = predictionOf(cur, j, row, spec);
-      if (!p) return;
-      traces.push({
-        x: p.t, y: p.v, yaxis: axisName(r), type: "scatter", mode: "lines+markers", name: `prediction at t = ${fmt(cur.samples[j].t)} s`,
-        legendgroup: "prediction", showlegend: !traces.some((tr) => tr.legendgroup === "prediction"),
-        line: { color: "#ff7f0e", width: 1.5, shape: row.kind === "u" ? "hv" : "linear" }, marker: { size: 3 }, meta: { run: cur.id, signal: row.name, kind: "prediction", k: cur.samples[j].k },
-        hoverinfo: "skip",
-      });
-    });
+    const first = traces.length;
+    traces.push(...predictionTraces(cur, rows, spec));
+    predicted.set(div, { first, count: traces.length - first, runs: views.map((v) => v.id).join(","), samples: cur.samples.length });
     for (const ch of cur.changes || []) {
       layout.shapes.push({ type: "line", xref: "x", x0: ch.t, x1: ch.t, yref: "paper", y0: 0, y1: 1, line: { color: "#9467bd", width: 1.5, dash: "dot" } });
       layout.annotations.push({ x: ch.t, xref: "x", y: 1, yref: "paper", yanchor: "bottom", text: "retuned", showarrow: false, font: { size: 10, color: "#9467bd" }, hovertext: describeOverrides(ch.overrides) });
     }
   }
-  Plotly.react(div, traces, layout, PLOT_CONFIG);
-  return traces;
+  const done = Plotly.react(div, traces, layout, PLOT_CONFIG);
+  return { traces, done };
+}
+
+let pendingHover = false;
+function schedulePredictions() {
+  if (pendingHover) return;
+  pendingHover = true;
+  requestAnimationFrame(() => {
+    pendingHover = false;
+    if (pending) return; // a full redraw is coming anyway
+    redrawPredictions();
+  });
 }
 
 let pending = false;
@@ -492,17 +548,35 @@ function redraw() {
   const t0 = performance.now();
   const views = [state.current, ...state.overlays].filter(Boolean);
   const spec = layoutSpec(state.current);
-  const main = figure("plot-main", spec.main, views, spec, "Outputs and inputs");
-  figure("plot-detail", spec.detail, views, spec, "Input rates, constraints and solver");
-  figure("plot-states", spec.states, views, spec, "States (with the prediction at the hovered step)");
+  const figs = [
+    figure("plot-main", spec.main, views, spec, "Outputs and inputs"),
+    figure("plot-detail", spec.detail, views, spec, "Input rates, constraints and solver"),
+    $("states-box").open ? figure("plot-states", spec.states, views, spec, "States (with the prediction at the hovered step)") : (predicted.delete("plot-states"), { traces: [], done: null }),
+  ];
   const ms = performance.now() - t0;
   const n = state.current ? state.current.samples.length : 0;
-  state.redraws.push({ samples: n, ms, points: main.reduce((a, tr) => a + tr.x.length, 0) });
+  state.redraws.push({ samples: n, ms, points: figs[0].traces.reduce((a, tr) => a + tr.x.length, 0) });
   if (state.redraws.length > 500) state.redraws.shift();
   metricsTable(views);
   downloads();
   expose();
+  return Promise.all(figs.map((f) => f.done).filter(Boolean));
 }
+
+// for benchmarks (benchmarks/studio_plot.py): the time of one full redraw of the figures,
+// until the browser has painted it, and of a hover that redraws the predictions
+window.studioDebug = {
+  showRun,
+  async timeRedraw(hoverK = null) {
+    const t0 = performance.now();
+    if (hoverK !== null) {
+      state.hoverK = hoverK;
+      await redrawPredictions();
+    } else await redraw();
+    await new Promise((res) => requestAnimationFrame(() => setTimeout(res, 0)));
+    return performance.now() - t0;
+  },
+};
 
 function expose() {
   const cur = state.current;
@@ -535,7 +609,7 @@ function hover(ev) {
   if (lo > 0 && Math.abs(s[lo - 1].t - t) < Math.abs(s[lo].t - t)) lo -= 1;
   if (state.hoverK !== lo) {
     state.hoverK = lo;
-    scheduleRedraw();
+    schedulePredictions();
   }
 }
 
@@ -682,7 +756,7 @@ function wire() {
     const div = $(id);
     Plotly.newPlot(div, [], { height: 200 }, PLOT_CONFIG).then(() => div.on("plotly_hover", hover));
   }
-  $("states-box").addEventListener("toggle", () => Plotly.Plots.resize($("plot-states")));
+  $("states-box").addEventListener("toggle", () => { if ($("states-box").open) redraw(); });
   mountBatches($("batches"), ctx);
   mountAnalyses($("analyses"), ctx);
   import("./view3d.js")

@@ -12,7 +12,7 @@ const STYLE = {
   root: "display:flex;flex-direction:column;gap:6px;height:100%;min-height:480px",
   bar: "display:flex;gap:12px;align-items:center;font-size:13px",
   msg: "margin:0;padding:8px 10px;border-radius:4px;background:#f4f4f5;color:#333",
-  frame: "flex:1;width:100%;min-height:460px;border:1px solid #ccc;border-radius:4px;background:#fff",
+  frame: "flex:none;width:100%;height:calc(100vh - 170px);min-height:460px;border:1px solid #ccc;border-radius:4px;background:#fff",
 };
 const LOOPBACK = new Set(["127.0.0.1", "localhost", "[::1]", "::1"]);
 

@@ -32,10 +32,9 @@ def plotted(page: Any, div: str, run: str, signal: str, kind: str) -> dict[str, 
 def open_studio(guarded: Any, server: Any, problem: str = "dc_servo") -> Any:
     g = guarded()
     page = g.page
-    page.goto(f"{server.url}/")
+    page.goto(f"{server.url}/studio/?problem={problem}")
     page.wait_for_selector("body[data-ready='1']", state="attached", timeout=30_000)
-    page.select_option("#problem", problem)
-    page.wait_for_function(f"document.querySelector('#description').textContent.includes({problem!r}) || document.querySelector('#form [data-path]') !== null")
+    assert page.input_value("#problem") == problem
     return g
 
 
@@ -60,8 +59,14 @@ def test_plotly_is_served_from_the_installed_package(server) -> None:
 
 
 def test_change_a_weight_run_and_see_the_plots_fill(server, guarded) -> None:
-    g = open_studio(guarded, server)
+    g = guarded()
     page = g.page
+    page.goto(f"{server.url}/")  # the root redirects to the studio
+    page.wait_for_selector("body[data-ready='1']", state="attached", timeout=30_000)
+    page.select_option("#problem", "sliding_mode_ocp")
+    page.wait_for_function("document.querySelector('#description').textContent.includes('sliding')")
+    page.select_option("#problem", "dc_servo")
+    page.wait_for_function("document.querySelector('#description').textContent.toLowerCase().includes('servo')")
     options = page.eval_on_selector_all("#problem option", "els => els.map(e => e.value)")
     assert "dc_servo" in options and "sliding_mode_ocp" in options
     assert "servo" in page.inner_text("#description").lower()

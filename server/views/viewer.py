@@ -588,15 +588,17 @@ class Viewer:
                     self._line(f"/reference_path/{name}", _decimate(refs), self._colour(sh, name), 0.004)
 
     def _set_camera(self, scene: dict[str, Any], sh: _Show) -> None:
-        cam = self.server.initial_camera
+        """The scene's camera (or a default) for browsers that connect later and for those
+        already connected (an embedded view opened before the run was chosen)."""
+        position = tuple(scene["camera"]) if scene.get("camera") else (0.0, -3.0, 1.2)
+        look_at = tuple(scene["look_at"]) if scene.get("look_at") else (0.0, 0.0, 0.0)
+        cams = [self.server.initial_camera]
         with contextlib.suppress(Exception):
-            if scene.get("camera"):
-                cam.position = tuple(scene["camera"])
-            if scene.get("look_at"):
-                cam.look_at = tuple(scene["look_at"])
-            elif not scene.get("camera"):
-                cam.look_at = (0.0, 0.0, 0.0)
-                cam.position = (0.0, -3.0, 1.2)
+            cams += [c.camera for c in self.server.get_clients().values()]
+        for cam in cams:
+            with contextlib.suppress(Exception):
+                cam.position = position
+                cam.look_at = look_at
 
     # ------------------------------------------------------------------ playback
     def _play_loop(self) -> None:
