@@ -14,6 +14,28 @@ tolerance alone would accept u = 0. Solves run to an absolute eps of 1e-6 on the
 (eps_rel = 0: a relative test is loosened by large unweighted states) with solution polishing by
 default; ``info['polished']`` and the status say whether the QP was solved to tolerance.
 
+Termination is on the primal and dual residuals only: OSQP 1.x's duality-gap test is off
+(``check_dualgap = False``). With eps_rel = 0 that test asks |gap| <= eps_abs, and OSQP's gap
+(objective minus dual objective at the current iterate) is about x'r_dual + y'r_prim, so
+it needs residuals of eps_abs / |x| and eps_abs / |y|: it gets harder the farther the state is
+from the origin, not the closer the iterate is to the solution. On dc_servo:sine with output
+weight 5 (the load runs away at -1 rad/s, thetaM passes -1000 rad in 60 s) ADMM met both
+residual tests within a few hundred iterations but stalled on the gap near 1e-5, up to
+max_iter = 200000 per step; 600 s took 890 s of solve time (median 200000 iterations) with the
+test and 1.8 s (median 150, the largest 1150 at the soft constraint's first activation)
+without it. The residual tests (1e-6 on the scaled QP) and the polish give the accuracy.
+
+OSQP settings a code export must mirror (the set-up of ``LinearMPC._build``): rho, scaling,
+adaptive_rho, eps_abs, eps_rel, max_iter, polishing, warm_starting, time_limit from
+``solver_options`` (OSQPOptions; defaults rho 0.1, adaptive rho on, scaling 10, eps_abs 1e-6,
+eps_rel 0, max_iter 200000, polishing on, warm start on, no time limit), and fixed here:
+check_dualgap = False, adaptive_rho_interval = 50 (rho adapted by iteration count, never by
+time, so runs are reproducible), polish_refine_iter = 5; everything else at OSQP 1.1's
+defaults (sigma 1e-6, alpha 1.6, adaptive_rho_tolerance 5, check_termination 25, delta 1e-6,
+scaled_termination off). The solver keeps its adapted rho from one step to the next (OSQP's
+behaviour; a rebuild resets it to ``rho``). The QP's own scaling (``_scaled``) and the
+shifted warm start (below) are part of what must be mirrored.
+
 Each solve is warm-started from the previous solution shifted one prediction step: the states,
 the inputs where moves are not blocked, and the duals of the dynamics rows (the costates); the
 duals of the inequality rows are kept as they were, which measured better on steady states with
@@ -70,6 +92,14 @@ _STATUS = {
     8: "max_iter",
 }
 _FALLBACK_REASON = {3: "infeasible", 4: "infeasible", 5: "failed", 6: "failed", 7: "not_converged", 8: "not_converged", 9: "failed", 10: "failed", 11: "failed"}
+
+
+#: OSQP settings fixed by the controller (not in solver_options; see the module docstring)
+_FIXED_SETTINGS: dict[str, Any] = {
+    "polish_refine_iter": 5,
+    "check_dualgap": False,
+    "adaptive_rho_interval": 50,
+}
 
 
 def _runtime_settings(o: OSQPOptions) -> dict[str, Any]:
@@ -309,7 +339,7 @@ class LinearMPC(LinearControllerBase):
             adaptive_rho=o.adaptive_rho,
             scaling=o.scaling,
             verbose=False,
-            polish_refine_iter=5,
+            **_FIXED_SETTINGS,
             **_runtime_settings(o),
         )
         self.ntheta = design.ntheta
