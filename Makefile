@@ -33,6 +33,7 @@ bench: $(STAMP)
 	$(PY) benchmarks/nmpc_step.py
 	$(PY) benchmarks/realtime_step.py
 	$(PY) benchmarks/nonsmooth.py
+	$(PY) benchmarks/studio_plot.py
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check solvers server problems tests benchmarks

@@ -393,7 +393,9 @@ function seriesOf(view, row, spec) {
 function predictionOf(view, j, row, spec) {
   const s = view.samples[j];
   if (!s) return null;
-  const ts = view.ts || (spec.problem.controller || {}).ts || 1;
+  const c = spec.problem.controller || {};
+  // the prediction's step: the horizon time over N when the problem sets one, else ts
+  const ts = c.horizon_time && c.horizon ? c.horizon_time / c.horizon : view.ts || c.ts || 1;
   if (row.kind === "u" && s.predicted_u) return { t: s.predicted_u.map((_, i) => s.t + i * ts), v: s.predicted_u.map((u) => u[row.i]) };
   if (row.kind === "x" && s.predicted_x) return { t: s.predicted_x.map((_, i) => s.t + i * ts), v: s.predicted_x.map((x) => x[row.i]) };
   const si = row.kind === "y" && s.predicted_x ? spec.stateNames.indexOf(row.name) : -1;

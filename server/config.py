@@ -43,7 +43,6 @@ class Settings(BaseSettings):
     max_body_bytes: int = Field(2_000_000, ge=1024)
     max_batch_runs: int = Field(10_000, ge=1)
     cors_origins: str = Field("", description="Comma-separated origins; empty: CORS off.")
-    rerun_viewer: bool = False
     chunk_interval_s: float = Field(0.02, gt=0, description="Workers send samples at least this often.")
     chunk_samples: int = Field(100, ge=1, description="... or every this many samples.")
 

@@ -48,6 +48,9 @@ class Sample:
         The controller's :class:`~solvers.base.StepResult` fields for this step.
     poses : dict or None
         3-D poses when the problem has a scene (None for linear problems).
+    predicted_poses : dict or None
+        The bodies' paths along the prediction, ``{body: [[x, y, z], ...]}`` (j = 0..N), when
+        the problem has a scene and the controller predicts the plant's states.
     events : list of dict
         Plant events during this step (hybrid plants; empty for linear plants).
     """
@@ -69,9 +72,10 @@ class Sample:
     info: dict[str, float]
     poses: dict[str, Any] | None = None
     events: list[dict[str, Any]] = field(default_factory=list)
+    predicted_poses: dict[str, Any] | None = None
 
     def to_dict(self) -> dict[str, Any]:
-        return {
+        d = {
             "k": self.k,
             "t": self.t,
             "x": _list(self.x),
@@ -90,6 +94,9 @@ class Sample:
             "poses": self.poses,
             "events": self.events,
         }
+        if self.predicted_poses is not None:
+            d["predicted_poses"] = self.predicted_poses
+        return d
 
 
 def _num(v: float) -> float | None:
@@ -391,6 +398,16 @@ class ClosedLoop(Iterator[Sample]):
             self.x_final = np.asarray(X[-1], float).copy()
         return sample
 
+    def _predicted_poses(self, res: StepResult, t: float) -> dict[str, Any] | None:
+        """Where the scene's bodies go along the controller's prediction (for the 3-D view);
+        None without a scene or a prediction of the plant's states."""
+        if self.poser is None or res.predicted_x is None:
+            return None
+        from .scene_predict import predicted_paths
+
+        paths = predicted_paths(self.poser, res.predicted_x, res.predicted_u, t, self.ts)
+        return paths or None
+
     def __next__(self) -> Sample:
         if self.k >= self.n_steps:
             if self.x_final is None:
@@ -437,6 +454,7 @@ class ClosedLoop(Iterator[Sample]):
             info=dict(res.info),
             events=events,
             poses=self.poser.poses(t, x, res.u) if self.poser is not None else None,
+            predicted_poses=self._predicted_poses(res, t),
         )
         self.x = np.asarray(x_next, float)
         self.k += 1
