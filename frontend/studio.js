@@ -347,26 +347,28 @@ function layoutSpec(view) {
   const withUnit = (name, unit) => (unit ? `${name} [${unit}]` : name);
   const uo = unitsOf("outputs"), ui = unitsOf("inputs"), us = unitsOf("states");
   const main = [
-    ...(names.outputs || []).map((name, i) => ({ kind: "y", i, name, title: withUnit(name, uo[i]), bound: (bounds.outputs || {})[name], ref: refKeys.length === 0 || refKeys.includes(name) })),
-    ...(names.inputs || []).map((name, i) => ({ kind: "u", i, name, title: withUnit(name, ui[i]), bound: (bounds.inputs || {})[name] })),
+    ...(names.outputs || []).map((name, i) => ({ kind: "y", i, name, signal: name, title: withUnit(name, uo[i]), bound: (bounds.outputs || {})[name], ref: refKeys.length === 0 || refKeys.includes(name) })),
+    ...(names.inputs || []).map((name, i) => ({ kind: "u", i, name, signal: name, title: withUnit(name, ui[i]), bound: (bounds.inputs || {})[name] })),
   ];
   const detail = [
-    ...(names.inputs || []).map((name, i) => ({ kind: "du", i, name: `Δ${name}`, title: withUnit(`Δ${name}`, ui[i] ? `${ui[i]}/step` : ""), bound: (bounds.input_rates || {})[name] })),
+    ...(names.inputs || []).map((name, i) => ({ kind: "du", i, name: `Δ${name}`, signal: name, title: withUnit(`Δ${name}`, ui[i] ? `${ui[i]}/step` : ""), bound: (bounds.input_rates || {})[name] })),
     { kind: "violation", name: "violation", title: "bound violation / slack" },
     { kind: "solve", name: "solve time", title: "solve time [ms]" },
     { kind: "iterations", name: "iterations", title: "iterations" },
   ];
-  const states = (names.states || []).map((name, i) => ({ kind: "x", i, name, title: withUnit(name, us[i]) }));
+  const states = (names.states || []).map((name, i) => ({ kind: "x", i, name, signal: name, title: withUnit(name, us[i]) }));
   return { main, detail, states, problem, stateNames: names.states || [] };
 }
 
 // per-step bound violation of the outputs and inputs (display only)
-function violationOf(s, spec) {
+function violationOf(s, spec, view) {
   let v = 0;
   for (const row of spec.main) {
     const b = row.bound;
     if (!b) continue;
-    const val = row.kind === "y" ? s.y[row.i] : s.u[row.i];
+    const i = indexIn(view, row);
+    if (i < 0) continue;
+    const val = row.kind === "y" ? s.y[i] : s.u[i];
     if (val === null || val === undefined) continue;
     if (b.max !== null && b.max !== undefined) v = Math.max(v, val - b.max);
     if (b.min !== null && b.min !== undefined) v = Math.max(v, b.min - val);
@@ -374,15 +376,25 @@ function violationOf(s, spec) {
   return v;
 }
 
+// a row's signal in a run: by name, so runs of different problems (a linearized model and
+// its nonlinear origin) overlay signal by signal; -1 when the run has no such signal
+const GROUP = { y: "outputs", u: "inputs", du: "inputs", x: "states" };
+function indexIn(view, row) {
+  const names = view.names && view.names[GROUP[row.kind]];
+  return names ? names.indexOf(row.signal) : row.i;
+}
+
 function seriesOf(view, row, spec) {
   const s = view.samples;
   const t = s.map((x) => x.t);
+  const i = GROUP[row.kind] ? indexIn(view, row) : -1;
+  if (GROUP[row.kind] && i < 0) return { t: [], v: [] };
   switch (row.kind) {
-    case "y": return { t, v: s.map((x) => x.y[row.i]) };
-    case "u": return { t, v: s.map((x) => x.u[row.i]) };
-    case "x": return { t, v: s.map((x) => x.x[row.i]) };
-    case "du": return { t, v: s.map((x, j) => (j === 0 ? null : x.u[row.i] - s[j - 1].u[row.i])) };
-    case "violation": return { t, v: s.map((x) => violationOf(x, spec)) };
+    case "y": return { t, v: s.map((x) => x.y[i]) };
+    case "u": return { t, v: s.map((x) => x.u[i]) };
+    case "x": return { t, v: s.map((x) => x.x[i]) };
+    case "du": return { t, v: s.map((x, j) => (j === 0 ? null : x.u[i] - s[j - 1].u[i])) };
+    case "violation": return { t, v: s.map((x) => violationOf(x, spec, view)) };
     case "solve": return { t, v: s.map((x) => (x.solve_time_s === null ? null : 1e3 * x.solve_time_s)) };
     case "iterations": return { t, v: s.map((x) => x.iterations) };
     default: return { t, v: [] };
@@ -495,8 +507,9 @@ function figure(div, rows, views, spec, title) {
         meta: { run: view.id, signal: row.name, kind: row.kind, decimated: d.decimated },
         hovertemplate: `${row.name}: %{y:.4g}<extra>${view.label}</extra>`,
       });
-      if (row.kind === "y" && row.ref && view.samples.length && view.samples[0].ref) {
-        const rv = view.samples.map((s) => s.ref[row.i]);
+      if (row.kind === "y" && row.ref && view.samples.length && view.samples[0].ref && indexIn(view, row) >= 0) {
+        const ri = indexIn(view, row);
+        const rv = view.samples.map((s) => s.ref[ri]);
         const dr = decimate(t, rv, POINTS);
         traces.push({
           x: dr.x, y: dr.y, yaxis: axisName(r), type: "scatter", mode: "lines", name: "reference", legendgroup: "ref", showlegend: vi === 0 && r === 0,
