@@ -37,10 +37,23 @@ def predicted_paths(
     U = None if predicted_u is None else np.asarray(predicted_u, float)
     if U is not None and (U.ndim != 2 or U.shape[0] == 0):
         U = None
+    # one call of the poser's CasADi function on all horizon columns (CasADi maps a function
+    # over the columns of wider inputs), not one call per predicted state
+    M = X.shape[0]
+    Xc = X.T
+    Uc = np.zeros((poser.nu, M))
+    if U is not None and poser.nu:
+        idx = np.minimum(np.arange(M), U.shape[0] - 1)
+        ua = U[idx, : poser.nu]
+        Uc[: ua.shape[1], :] = ua.T
+    Tc = (t0 + ts * np.arange(M)).reshape(1, M)
+    vals = np.asarray(poser.fn(Xc, Uc, Tc), float).reshape(-1, M)
     out: dict[str, list[list[float]]] = {}
-    for j, x in enumerate(X):
-        u = None if U is None else U[min(j, U.shape[0] - 1)]
-        for name, pose in poser.poses(t0 + j * ts, x, u).items():
-            point = pose["points"][-1] if "points" in pose else pose["position"]
-            out.setdefault(name, []).append([float(v) for v in point])
+    i = 0
+    for name, key, n in poser.layout:
+        if key == "points" and n >= 3:
+            out[name] = vals[i + n - 3 : i + n, :].T.tolist()
+        elif key == "position":
+            out[name] = vals[i : i + 3, :].T.tolist()
+        i += n
     return out

@@ -50,7 +50,8 @@ class Sample:
         3-D poses when the problem has a scene (None for linear problems).
     predicted_poses : dict or None
         The bodies' paths along the prediction, ``{body: [[x, y, z], ...]}`` (j = 0..N), when
-        the problem has a scene and the controller predicts the plant's states.
+        the problem has a scene and the controller predicts the plant's states (nonlinear
+        and nonsmooth problems).
     events : list of dict
         Plant events during this step (hybrid plants; empty for linear plants).
     """
@@ -311,6 +312,7 @@ class ClosedLoop(Iterator[Sample]):
         T = getattr(c, "horizon_time", None)
         self.n_preview = max(self.N, int(math.ceil(T / c.ts - 1e-9))) if T else self.N
         # nonlinear outputs may depend on u: measured with the input held over the last sample
+        self.problem_kind = problem.kind
         self.outputs_with_u = problem.kind in ("nonlinear", "nonsmooth")
         noise = sim.noise
         self.rng = np.random.default_rng(noise.seed if noise else 0)
@@ -400,8 +402,10 @@ class ClosedLoop(Iterator[Sample]):
 
     def _predicted_poses(self, res: StepResult, t: float) -> dict[str, Any] | None:
         """Where the scene's bodies go along the controller's prediction (for the 3-D view);
-        None without a scene or a prediction of the plant's states."""
-        if self.poser is None or res.predicted_x is None:
+        None without a scene or a prediction of the plant's states, and for linear problems:
+        there it would add about half of a step's time (dc_servo: 0.1-0.2 ms on 0.3 ms) to a
+        display detail, and the viewer reads bare-state positions from predicted_x anyway."""
+        if self.poser is None or res.predicted_x is None or self.problem_kind == "linear":
             return None
         from .scene_predict import predicted_paths
 

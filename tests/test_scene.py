@@ -58,3 +58,27 @@ def test_a_linear_problem_scene_uses_the_model_state_names():
     scene = {"bodies": [{"name": "mass", "shape": "box", "position": [names[0], "0", "0"]}]}
     tr = closed_loop(apply_overrides(pb, {"scene": scene, "simulation.duration": 1.0}))
     np.testing.assert_allclose([p["mass"]["position"][0] for p in tr.poses], tr.x[:, 0], atol=1e-12)
+
+
+def test_samples_carry_the_predicted_paths_of_a_nonlinear_problem() -> None:
+    """A nonlinear problem's samples carry the bodies' paths along the prediction (the 3-D
+    view draws them); the first point of each path is the body at the predicted x_0, and the
+    cart's path is the predicted cart position. Linear problems carry none (cost)."""
+    from solvers import iter_closed_loop, load_problem
+    from solvers.scene import make_poser
+
+    problem = load_problem("cartpole")
+    poser = make_poser(problem)
+    loop = iter_closed_loop(problem)
+    samples = [next(loop) for _ in range(4)]
+    s = samples[3].to_dict()
+    paths = s["predicted_poses"]
+    assert set(paths) == {"rail", "cart", "pole", "tip"}
+    X = s["predicted_x"]
+    assert len(paths["tip"]) == len(X)
+    p_col = loop.names["states"].index("p")
+    assert [pt[0] for pt in paths["cart"]] == pytest.approx([x[p_col] for x in X], abs=1e-12)
+    first = poser.poses(s["t"], X[0], s["predicted_u"][0])
+    assert paths["tip"][0] == pytest.approx(first["tip"]["position"], abs=1e-12)
+    assert paths["pole"][-1] == pytest.approx(poser.poses(s["t"] + (len(X) - 1) * loop.ts, X[-1], s["predicted_u"][-1])["pole"]["points"][-1], abs=1e-12)
+    assert "predicted_poses" not in next(iter_closed_loop(load_problem("dc_servo"))).to_dict()

@@ -104,7 +104,9 @@ def decode(payload: bytes) -> list[dict[str, Any]]:
         count = int(np.prod(shape)) if shape else 1
         arr = np.frombuffer(body[off : off + 8 * count], dtype=np.float64).reshape(shape)
         rows = arr.tolist()
+        if np.isnan(arr).any():  # None inside the arrays was stored as NaN
+            rows = [_nan_to_none(r) for r in rows]
         for s, row in zip(out, rows, strict=True):
-            s[name] = _nan_to_none(row)
+            s[name] = row
     order = ["k", "t", *ARRAY_FIELDS]
     return [{**{k: s[k] for k in order if k in s}, **{k: v for k, v in s.items() if k not in order}} for s in out]
