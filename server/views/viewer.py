@@ -72,6 +72,10 @@ def _rgb(color: str) -> tuple[int, int, int]:
     return int(c[0:2], 16), int(c[2:4], 16), int(c[4:6], 16)
 
 
+#: the colour of predicted trajectories (the studio's plots draw predictions in the same orange)
+PREDICTED_RGB = (255, 127, 14)
+
+
 def _pale(rgb: tuple[int, int, int], amount: float = 0.55) -> tuple[int, int, int]:
     r, g, b = rgb
     return tuple(int(round(v + (255 - v) * amount)) for v in (r, g, b))  # type: ignore[return-value]
@@ -548,8 +552,10 @@ class Viewer:
                     h.wxyz = vtf.SO3.from_rpy_radians(roll, pitch, yaw).wxyz
             keep: set[str] = set()
             for name, pts in f.predicted.items():
+                if len(pts) < 2 or all(p == pts[0] for p in pts):  # a body that stays put
+                    continue
                 node = f"/predicted/{name}"
-                self._line(node, pts, _pale(self._colour(sh, name), 0.3), 0.008)
+                self._line(node, pts, PREDICTED_RGB, 0.012)  # orange, as the studio's predictions
                 keep.add(node)
             self._hide("/predicted/", keep)
             keep = set()
