@@ -23,7 +23,7 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from solvers import ProblemError
 
-from .api import analyses, batches, problems, recordings, runs, stream, viewer
+from .api import analyses, batches, exports, problems, recordings, runs, stream, viewer
 from .api.auth import TokenAuth, require_token
 from .api.schemas import STREAM_MESSAGES
 from .config import Settings
@@ -156,7 +156,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app = FastAPI(title="MPC Studio", version="0.1.0", description=DESCRIPTION, lifespan=lifespan, docs_url="/docs", openapi_url="/openapi.json")
     app.state.settings = settings
     deps = [Depends(require_token)]
-    for r in (problems.router, runs.router, batches.router, analyses.router, recordings.router, viewer.router):
+    for r in (problems.router, runs.router, batches.router, analyses.router, recordings.router, viewer.router, exports.router):
         app.include_router(r, prefix="/api", dependencies=deps)
     app.include_router(stream.router, prefix="/api")
 

@@ -1,4 +1,4 @@
-"""The ``mpc-studio`` command line: validate, run, qp, serve, rerun-live.
+"""The ``mpc-studio`` command line: validate, run, qp, export, serve, rerun-live.
 
 PROBLEM is a .toml/.json file or a library reference ``name[:variant]``. Bad input (an
 invalid problem, an unknown override path, an unreadable file) prints what is wrong, with
@@ -129,6 +129,37 @@ def cmd_run(args: argparse.Namespace) -> int:
         if key in m:
             val = m[key]
             print(f"  {key:20s} {'n/a' if val is None else f'{val:.6g}'}")
+    print(f"wrote {out}")
+    return 0
+
+
+def read_trajectory(path: str) -> dict[str, Any]:
+    """A trajectory JSON: ``mpc-studio run``'s output (its ``trajectory``) or GET
+    /api/runs/{id}/trajectory's body."""
+    from solvers import ProblemError
+
+    try:
+        doc = json.loads(Path(path).read_text())
+    except json.JSONDecodeError as err:
+        raise ProblemError(f"{path} is not JSON: {err}", "--trajectory") from None
+    if isinstance(doc, dict) and isinstance(doc.get("trajectory"), dict):
+        doc = doc["trajectory"]
+    if not isinstance(doc, dict) or not all(k in doc for k in ("t", "meas", "u")):
+        raise ProblemError(f"{path} holds no trajectory (t, meas and u are needed)", "--trajectory")
+    return doc
+
+
+def cmd_export(args: argparse.Namespace) -> int:
+    from solvers.codegen import check_exportable, export
+
+    p = _load(args)
+    check_exportable(p)  # before a closed-loop run: a refusal is immediate
+    traj = read_trajectory(args.trajectory) if args.trajectory else None
+    bundle = export(p, traj)
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_bytes(bundle.to_zip())
+    print(f"{p.name}: {bundle.kind.solver} bundle {bundle.folder}/ ({len(bundle.files)} files), replay tolerance {bundle.kind.tolerance:g}")
     print(f"wrote {out}")
     return 0
 
@@ -276,6 +307,16 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--parameters", help="comma-separated parameter blocks: x,d,u_prev,r,v,u_target")
     q.add_argument("--json", action="store_true")
     q.set_defaults(func=cmd_qp)
+    ex = sub.add_parser("export", help="write the controller as a C code bundle (zip) with test vectors")
+    ex.add_argument("problem")
+    ex.add_argument("--set", action="append", metavar="PATH=VALUE", help="override a field (repeatable)")
+    ex.add_argument(
+        "--trajectory",
+        metavar="RUN.json",
+        help="the run whose inputs become the test vectors (mpc-studio run's output or GET /api/runs/{id}/trajectory); default: a fresh closed-loop run",
+    )
+    ex.add_argument("--out", required=True, help="output .zip")
+    ex.set_defaults(func=cmd_export)
     sv = sub.add_parser("serve", help="start the studio server (settings from MPC_STUDIO_* variables)")
     sv.add_argument("--host", help="bind address (default 127.0.0.1; others need MPC_STUDIO_TOKEN)")
     sv.add_argument("--port", type=int)

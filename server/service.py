@@ -6,7 +6,9 @@ messages, storing what the event says is not stored yet (local workers write a r
 sample chunks and end themselves; the endings of killed workers and everything from other
 executors are stored here). Analyses (issue 7) are jobs of kind ``analysis``: their
 workers store nothing, the service records their start and their end (result or error) in
-the store's ``analyses`` table. Event handling runs in the supervisor thread.
+the store's ``analyses`` table. C exports (issue 8) are jobs of kind ``export``: nothing is
+stored, the zip comes back to the waiting request through a Future. Event handling runs in
+the supervisor thread.
 """
 
 from __future__ import annotations
@@ -14,6 +16,8 @@ from __future__ import annotations
 import gc
 import logging
 import time
+import uuid
+from concurrent.futures import Future
 from typing import Any
 
 from .config import Settings
@@ -34,6 +38,7 @@ class RunService:
         )
         self.latency: list[float] = []  # worker creation -> hub publish, seconds (diagnostics)
         self._analyses: set[str] = set()  # analysis jobs queued or running (their events differ)
+        self._exports: dict[str, Future[bytes]] = {}  # C exports queued or running
 
     def start(self) -> None:
         # the app, its imports and the store are loaded: exempt them from the cyclic garbage
@@ -45,6 +50,9 @@ class RunService:
     def stop(self) -> None:
         left = self.executor.stop()
         for job_id in left:
+            if job_id in self._exports:
+                self._exports.pop(job_id).set_exception(ExportFailed("the server stopped during the export"))
+                continue
             if job_id in self._analyses:
                 self.store.finish_analysis(
                     job_id, "failed", error="interrupted: the server stopped while the analysis was queued or running"
@@ -91,6 +99,15 @@ class RunService:
         self.executor.submit({"id": analysis_id, "kind": "analysis", "analysis": analysis, "problem": problem})
         return analysis_id
 
+    def create_export(self, problem: dict[str, Any], trajectory: dict[str, Any]) -> Future[bytes]:
+        """Queue a C export of a problem's controller with a run's trajectory as the test
+        vectors (a worker job, not stored: the zip comes back in the future)."""
+        export_id = f"export-{uuid.uuid4().hex}"
+        fut: Future[bytes] = Future()
+        self._exports[export_id] = fut
+        self.executor.submit({"id": export_id, "kind": "export", "problem": problem, "trajectory": trajectory})
+        return fut
+
     def cancel(self, run_id: str) -> bool:
         return self.executor.cancel(run_id)
 
@@ -99,6 +116,14 @@ class RunService:
 
     # ------------------------------------------------------------------ events
     def on_event(self, job_id: str, kind: str, payload: dict[str, Any]) -> None:
+        if job_id in self._exports:
+            if kind == "end":
+                fut = self._exports.pop(job_id)
+                if payload.get("status") == "succeeded":
+                    fut.set_result(payload["zip"])
+                else:
+                    fut.set_exception(ExportFailed(f"{payload.get('status', 'failed')}: {payload.get('error') or 'the export failed'}"))
+            return
         if job_id in self._analyses:
             self._on_analysis_event(job_id, kind, payload)
             return
@@ -148,6 +173,10 @@ class RunService:
                 if status != "failed":
                     error = f"{status}: {error}"
                 self.store.finish_analysis(job_id, "failed", error=error)
+
+
+class ExportFailed(Exception):
+    """A C export job failed in its worker (the message says why)."""
 
 
 def end_message(run: dict[str, Any]) -> dict[str, Any]:

@@ -96,9 +96,27 @@ def _run_analysis(conn: Connection, job: dict[str, Any]) -> None:
     conn.send(("end", job_id, {"status": "succeeded", "result": result, "stored": False}))
 
 
+def _run_export(conn: Connection, job: dict[str, Any]) -> None:
+    """A C bundle of a run's controller: the zip's bytes in the end message."""
+    job_id = job["id"]
+    conn.send(("started", job_id, {"info": {"export": True}, "versions": _versions(), "pid": os.getpid(), "stored": False}))
+    try:
+        from solvers import load_problem
+        from solvers.codegen import export
+
+        data = export(load_problem(job["problem"]), job["trajectory"]).to_zip()
+    except Exception as err:  # report, never die silently
+        conn.send(("end", job_id, {"status": "failed", "error": _error_text(err), "stored": False}))
+        return
+    conn.send(("end", job_id, {"status": "succeeded", "zip": data, "stored": False}))
+
+
 def _run_job(conn: Connection, job: dict[str, Any]) -> None:
     if job.get("kind") == "analysis":
         _run_analysis(conn, job)
+        return
+    if job.get("kind") == "export":
+        _run_export(conn, job)
         return
     report = _Report(conn, job)
     try:

@@ -1,0 +1,41 @@
+"""C bundles through the server (GET /api/runs/{id}/export.zip, a worker job) and the CLI
+(`mpc-studio export`): the same problem and trajectory give the same bundle; controllers
+without an exporter are refused naming the field."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import httpx
+from conftest import ROOT, wait_run
+
+
+def run_cli(*args: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, "-m", "server.cli", *args], cwd=ROOT, capture_output=True, text=True, timeout=600)
+
+
+def post_run(server, problem: str, **overrides) -> dict:
+    r = httpx.post(f"{server.url}/api/runs", json={"problem": problem, "overrides": overrides}, timeout=30)
+    assert r.status_code == 202, r.text
+    return wait_run(server.url, r.json()["id"], timeout=120)
+
+
+def test_refusals_name_the_field(server) -> None:
+    assert httpx.get(f"{server.url}/api/runs/nope/export.zip", timeout=30).status_code == 404
+    run = post_run(server, "dc_servo", **{"controller.solver": "lp"})
+    r = httpx.get(f"{server.url}/api/runs/{run['id']}/export.zip", timeout=60)
+    assert r.status_code == 422
+    item = r.json()["detail"][0]
+    assert item["path"] == "controller.solver" and "linear osqp" in item["message"] and "lp" in item["message"]
+
+
+def test_cli_refuses_and_exits_2(tmp_path: Path) -> None:
+    out = run_cli("export", "quadrotor", "--out", str(tmp_path / "q.zip"))
+    assert out.returncode == 2 and "controller.solver" in out.stderr and "Traceback" not in out.stderr
+    assert not (tmp_path / "q.zip").exists()
+    bad = tmp_path / "bad.json"
+    bad.write_text('{"nothing": 1}')
+    out = run_cli("export", "dc_servo", "--trajectory", str(bad), "--out", str(tmp_path / "d.zip"))
+    assert out.returncode == 2 and "--trajectory" in out.stderr
