@@ -149,6 +149,8 @@ def _setup(problem: Any, rows: list[dict[str, Any]]) -> dict[str, Any]:
     reg = float(opts.regularization)
     out: list[ca.SX] = []
     f_total = ca.SX(0)
+    a_pat = np.zeros((nx, nx), bool)
+    b_pat = np.zeros((nx, nu), bool)
     for k in range(N + 1):
         z = ca.vertcat(Xs[k], Us[k]) if k < N else Xs[k]
         nz = z.shape[0]
@@ -169,6 +171,9 @@ def _setup(problem: Any, rows: list[dict[str, Any]]) -> dict[str, Any]:
             B = -ca.mtimes(Di, ca.jacobian(gk, Us[k]))
             cdef = -ca.mtimes(Di, gk)
             out += [ca.vec(A.T), ca.vec(B.T), cdef]
+            for M, pat in ((A, a_pat), (B, b_pat)):
+                for i, j in zip(*M.sparsity().get_triplet(), strict=True):
+                    pat[i, j] = True
         rk = r[r_rows[k]] if r_rows[k] else ca.SX(0, 1)
         if rk.shape[0]:
             J = ca.jacobian(rk, z)
@@ -200,7 +205,18 @@ def _setup(problem: Any, rows: list[dict[str, Any]]) -> dict[str, Any]:
         k4 = model.f(xk + dt * k3, us, pp, tt + dt)
         xk = xk + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
     plant_fn = ca.Function("mpc_plant", [xs, us, T], [xk], {"cse": True})
+
+    def rows_of(pat: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        ptr = np.concatenate([[0], np.cumsum(pat.sum(axis=1))]).astype(int)
+        return ptr, np.concatenate([np.nonzero(r)[0] for r in pat]).astype(int)
+
+    a_ptr, a_col = rows_of(a_pat)
+    b_ptr, b_col = rows_of(b_pat)
     return {
+        "a_ptr": a_ptr,
+        "a_col": a_col,
+        "b_ptr": b_ptr,
+        "b_col": b_col,
         "model": model,
         "ocp": ocp,
         "opts": opts,
@@ -281,6 +297,11 @@ def generate(problem: Any, rows: list[dict[str, Any]]) -> KindExport:
             c_array("double", "GUESS_X", X0g),
             c_array("double", "GUESS_U", U0g),
             c_array("double", "U_PREV0", u_prev0),
+            "/* the structural nonzeros of A_k and B_k (all stages), by row */\n",
+            c_array("int", "A_PTR", st["a_ptr"]),
+            c_array("int", "A_COL", st["a_col"]),
+            c_array("int", "B_PTR", st["b_ptr"]),
+            c_array("int", "B_COL", st["b_col"]),
         ]
     )
     glue = (
@@ -465,7 +486,8 @@ static int factorize(mpc_workspace *ws) {
         }
         for (int m = 0; m < NX; m++) {
             const double *pam = PA + m * NX, *pbm = PB + m * NU, *bm = B + m * NU;
-            for (int i = 0; i < NU; i++) {
+            for (int e = B_PTR[m]; e < B_PTR[m + 1]; e++) {
+                const int i = B_COL[e];
                 const double b = bm[i];
                 double *l = L + i * NU, *sb = Sb + i * NX;
                 for (int j = 0; j < NU; j++) l[j] += b * pbm[j];
@@ -488,7 +510,8 @@ static int factorize(mpc_workspace *ws) {
         }
         for (int m = 0; m < NX; m++) {
             const double *am = A + m * NX, *pam = PA + m * NX;
-            for (int i = 0; i < NX; i++) {
+            for (int e = A_PTR[m]; e < A_PTR[m + 1]; e++) {
+                const int i = A_COL[e];
                 const double a = am[i];
                 double *pk = Pk + i * NX;
                 for (int j = 0; j < NX; j++) pk[j] += a * pam[j];

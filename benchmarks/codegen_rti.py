@@ -1,0 +1,81 @@
+"""The exported SQP-RTI controller against the Python one on quadrotor:rti (issue 8).
+
+Both replay the same recorded inputs (test_vectors.csv: t, measurements, references): the C
+through mpc_step in a small timing program (clock_gettime around each call), the Python
+RTIMPC (OSQP, the variant's configuration) through Controller.step. Repeats are interleaved
+(C, Python, C, ...); per-step medians and p95 over the samples after the first (the first is
+the initialization: Ipopt in Python, SQP iterations in C), then the median over repeats.
+Prints the compiler flags and the C's agreement with the recorded inputs.
+
+    .venv/bin/python -m benchmarks.codegen_rti [--repeats 10]
+"""
+
+from __future__ import annotations
+
+import argparse
+import subprocess
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from benchmarks.codegen_cgmres import BENCH_C
+from solvers import load_problem
+from solvers.codegen import controller_inputs, export
+from solvers.nonlinear.rti import RTIMPC
+from solvers.simulate import closed_loop
+
+FLAGS = "gcc -O2 -std=c99 (glue: -Wall -Wextra -Werror; CasADi code: -O2 only), no -march"
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--repeats", type=int, default=10)
+    args = ap.parse_args()
+    problem = load_problem("quadrotor:rti")
+    traj = closed_loop(problem)
+    rows = controller_inputs(problem, traj)
+    b = export(problem, traj)
+    with tempfile.TemporaryDirectory() as d:
+        root = Path(d) / b.folder
+        for path, data in b.files.items():
+            p = root / path
+            p.parent.mkdir(parents=True, exist_ok=True)
+            p.write_bytes(data if isinstance(data, bytes) else data.encode())
+        (root / "bench.c").write_text(BENCH_C)
+        subprocess.run(["make", "-s", "libmpc.a", "replay"], cwd=root, check=True)
+        subprocess.run(
+            ["gcc", "-O2", "-std=c99", "-Iinclude", "-Isrc", "bench.c", "libmpc.a", "-lm", "-o", "bench"],
+            cwd=root,
+            check=True,
+        )
+        replay = subprocess.run(["./replay", "test_vectors.csv"], cwd=root, capture_output=True, text=True).stdout
+        c_stats, py_stats = [], []
+        for _ in range(args.repeats):
+            subprocess.run(["./bench", "test_vectors.csv", "times.txt"], cwd=root, check=True)
+            tc = np.loadtxt(root / "times.txt")[1:]
+            c_stats.append((np.median(tc), np.percentile(tc, 95), tc.size))
+            ctrl = RTIMPC(problem)
+            tp = []
+            for r in rows:
+                t0 = time.perf_counter()
+                ctrl.step(r["t"], r["meas"], r["ref"])
+                tp.append(time.perf_counter() - t0)
+            tpa = np.asarray(tp[1:])
+            py_stats.append((np.median(tpa), np.percentile(tpa, 95), tpa.size))
+    cm, cp = np.median([s[0] for s in c_stats]), np.median([s[1] for s in c_stats])
+    pm, pp = np.median([s[0] for s in py_stats]), np.median([s[1] for s in py_stats])
+    print(f"quadrotor:rti SQP-RTI, {len(rows) - 1} samples x {args.repeats} interleaved repeats; {FLAGS}")
+    print(f"  C replay: {replay.strip()}")
+    print(f"  C       median {cm * 1e6:8.1f} us  p95 {cp * 1e6:8.1f} us")
+    print(f"  Python  median {pm * 1e6:8.1f} us  p95 {pp * 1e6:8.1f} us")
+    print(f"  ratio Python/C  median {pm / cm:6.1f}  p95 {pp / cp:6.1f}")
+    print(
+        "  per repeat (C median, Python median) us:",
+        [(round(float(c[0]) * 1e6, 1), round(float(p[0]) * 1e6, 1)) for c, p in zip(c_stats, py_stats, strict=True)],
+    )
+
+
+if __name__ == "__main__":
+    main()
