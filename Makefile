@@ -34,6 +34,7 @@ bench: $(STAMP)
 	$(PY) benchmarks/realtime_step.py
 	$(PY) benchmarks/nonsmooth.py
 	$(PY) benchmarks/studio_plot.py
+	$(PY) benchmarks/codegen_step.py
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check solvers server problems tests benchmarks

@@ -373,6 +373,7 @@ static OSQPInt build_kkt(mpc_workspace *ws, OSQPInt nact, double delta) {
     return nnz;
 }
 
+#if POLISH
 /* OSQP's polish (src/polish.c of OSQP 1.0), on the scaled data of the generated solver */
 static void polish(mpc_workspace *ws) {
     OSQPSolver *s = SOLVER;
@@ -464,6 +465,7 @@ static void polish(mpc_workspace *ws) {
         info->duality_gap = gap; info->rel_kkt_error = kkt;
     }
 }
+#endif
 
 void mpc_reset(mpc_workspace *ws) {
     OSQPSolver *s = SOLVER;
