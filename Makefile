@@ -35,6 +35,8 @@ bench: $(STAMP)
 	$(PY) benchmarks/nonsmooth.py
 	$(PY) benchmarks/studio_plot.py
 	$(PY) benchmarks/codegen_step.py
+	$(PY) benchmarks/codegen_rti.py
+	$(PY) benchmarks/codegen_cgmres.py
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check solvers server problems tests benchmarks

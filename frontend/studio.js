@@ -669,6 +669,12 @@ function downloads() {
     el("a", { href: "#", id: "dl-problem", onclick: (e) => { e.preventDefault(); saveProblem(cur); } }, "problem as run"),
     el("a", { href: `${base}/recording.rrd`, download: `${cur.id}.rrd`, id: "dl-rrd" }, "rerun recording (.rrd)"),
   ];
+  // the C bundle, for the controllers solvers.codegen exports (EXPORTERS there)
+  const p = cur.problem || {};
+  const exportable = { linear: ["osqp"], nonlinear: ["sqp_rti", "cgmres"] }[p.kind] || [];
+  if (DONE.has(cur.status) && cur.samples.length && exportable.includes(solverOf(p)) && (p.controller || {}).mode !== "ocp") {
+    links.push(el("a", { href: `${base}/export.zip`, download: "", id: "dl-c" }, "C code bundle (.zip)"));
+  }
   box.replaceChildren(el("span", {}, "Download: "), ...links.flatMap((a, i) => (i ? [" · ", a] : [a])));
 }
 

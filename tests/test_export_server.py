@@ -4,8 +4,11 @@ without an exporter are refused naming the field."""
 
 from __future__ import annotations
 
+import io
+import json
 import subprocess
 import sys
+import zipfile
 from pathlib import Path
 
 import httpx
@@ -39,3 +42,28 @@ def test_cli_refuses_and_exits_2(tmp_path: Path) -> None:
     bad.write_text('{"nothing": 1}')
     out = run_cli("export", "dc_servo", "--trajectory", str(bad), "--out", str(tmp_path / "d.zip"))
     assert out.returncode == 2 and "--trajectory" in out.stderr
+
+
+def test_server_zip_equals_the_cli_bundle(server, tmp_path: Path) -> None:
+    run = post_run(server, "dc_servo")
+    r = httpx.get(f"{server.url}/api/runs/{run['id']}/export.zip", timeout=600)
+    assert r.status_code == 200, r.text
+    assert r.headers["content-type"] == "application/zip" and 'filename="mpc_dc_servo.zip"' in r.headers["content-disposition"]
+    traj = httpx.get(f"{server.url}/api/runs/{run['id']}/trajectory", timeout=60).json()
+    (tmp_path / "problem.json").write_text(json.dumps(run["problem"]))
+    (tmp_path / "run.json").write_text(json.dumps(traj))
+    out = run_cli("export", str(tmp_path / "problem.json"), "--trajectory", str(tmp_path / "run.json"), "--out", str(tmp_path / "cli.zip"))
+    assert out.returncode == 0, out.stderr
+    server_zip = zipfile.ZipFile(io.BytesIO(r.content))
+    cli_zip = zipfile.ZipFile(tmp_path / "cli.zip")
+    assert server_zip.namelist() == cli_zip.namelist()
+    names = server_zip.namelist()
+    assert "mpc_dc_servo/include/mpc.h" in names and "mpc_dc_servo/test_vectors.csv" in names
+    assert any(n.startswith("mpc_dc_servo/src/") and n.endswith(".c") for n in names)
+    for name in names:
+        assert server_zip.read(name) == cli_zip.read(name), name
+    # the test vectors are the run's: its measurements and inputs
+    rows = server_zip.read("mpc_dc_servo/test_vectors.csv").decode().splitlines()
+    assert len(rows) == 1 + run["n_samples"]
+    first = [float(v) for v in rows[1].split(",")]
+    assert first[0] == traj["t"][0] and first[-1] == traj["u"][0][-1]

@@ -8,6 +8,7 @@ from __future__ import annotations
 import csv
 import io
 import math
+import zipfile
 from typing import Any
 
 import httpx
@@ -101,6 +102,12 @@ def test_change_a_weight_run_and_see_the_plots_fill(server, guarded) -> None:
     # the metrics table shows the run's metrics
     cost = page.inner_text(f"#metrics tr[data-run='{shown['run']}'] td[data-metric='cost']")
     assert math.isclose(float(cost), run["metrics"]["cost"], rel_tol=1e-3)
+    # the C bundle of an exportable controller downloads from the page: the server's zip
+    with page.expect_download(timeout=300_000) as dl:
+        page.click("#dl-c")
+    zpath = dl.value.path()
+    names = zipfile.ZipFile(zpath).namelist()
+    assert "mpc_dc_servo/include/mpc.h" in names and "mpc_dc_servo/test_vectors.csv" in names
     # the predicted trajectory at a hovered step
     page.hover("#plot-main .nsewdrag", position={"x": 200, "y": 60})
     page.wait_for_function("window.studio.hoverK !== null")
