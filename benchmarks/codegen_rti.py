@@ -19,19 +19,20 @@ import time
 from pathlib import Path
 
 import numpy as np
+from codegen_cgmres import BENCH_C  # a sibling script: `python benchmarks/codegen_rti.py` puts benchmarks/ on sys.path
 
-from benchmarks.codegen_cgmres import BENCH_C
 from solvers import load_problem
 from solvers.codegen import controller_inputs, export
 from solvers.nonlinear.rti import RTIMPC
 from solvers.simulate import closed_loop
 
-FLAGS = "gcc -O2 -std=c99 (glue: -Wall -Wextra -Werror; CasADi code: -O2 only), no -march"
+FLAGS = "gcc {opt} -std=c99 (glue: -Wall -Wextra -Werror; CasADi code: {opt} only)"
 
 
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--repeats", type=int, default=10)
+    ap.add_argument("--opt", default="-O2", help="optimization flags for the bundle (its Makefile's OPT), default -O2")
     args = ap.parse_args()
     problem = load_problem("quadrotor:rti")
     traj = closed_loop(problem)
@@ -44,9 +45,9 @@ def main() -> None:
             p.parent.mkdir(parents=True, exist_ok=True)
             p.write_bytes(data if isinstance(data, bytes) else data.encode())
         (root / "bench.c").write_text(BENCH_C)
-        subprocess.run(["make", "-s", "libmpc.a", "replay"], cwd=root, check=True)
+        subprocess.run(["make", "-s", f"OPT={args.opt}", "libmpc.a", "replay"], cwd=root, check=True)
         subprocess.run(
-            ["gcc", "-O2", "-std=c99", "-Iinclude", "-Isrc", "bench.c", "libmpc.a", "-lm", "-o", "bench"],
+            ["gcc", *args.opt.split(), "-std=c99", "-Iinclude", "-Isrc", "bench.c", "libmpc.a", "-lm", "-o", "bench"],
             cwd=root,
             check=True,
         )
@@ -66,7 +67,7 @@ def main() -> None:
             py_stats.append((np.median(tpa), np.percentile(tpa, 95), tpa.size))
     cm, cp = np.median([s[0] for s in c_stats]), np.median([s[1] for s in c_stats])
     pm, pp = np.median([s[0] for s in py_stats]), np.median([s[1] for s in py_stats])
-    print(f"quadrotor:rti SQP-RTI, {len(rows) - 1} samples x {args.repeats} interleaved repeats; {FLAGS}")
+    print(f"quadrotor:rti SQP-RTI, {len(rows) - 1} samples x {args.repeats} interleaved repeats; {FLAGS.format(opt=args.opt)}")
     print(f"  C replay: {replay.strip()}")
     print(f"  C       median {cm * 1e6:8.1f} us  p95 {cp * 1e6:8.1f} us")
     print(f"  Python  median {pm * 1e6:8.1f} us  p95 {pp * 1e6:8.1f} us")
