@@ -8,7 +8,8 @@ ClosedLoop(problem).controller, reset as in the run) steps through the same inpu
 Controller.step. Repeats are interleaved (C, Python, C, ...); per repeat the median and p95
 per step, then the median over repeats; ratios Python / C.
 
-Rows are ``ROWS``: (kind, problem reference); another kind adds its rows there.
+Rows are ``ROWS``: (kind, problem reference, optionally ``|sparse`` or ``|condensed`` for
+``controller.solver_options.qp_form``); another kind adds its rows there.
 
     .venv/bin/python benchmarks/codegen_step.py [--repeats 5] [--passes 20] [--only dc_servo]
 """
@@ -26,7 +27,8 @@ import numpy as np
 
 #: (kind, problem reference), in print order
 ROWS: list[tuple[str, str]] = [
-    ("linear", "dc_servo"),
+    ("linear", "dc_servo"),  # its own QP form: condensed (3 variables)
+    ("linear", "dc_servo|sparse"),  # the same problem's sparse QP (43 variables), as before
     ("linear", "double_integrator"),
 ]
 
@@ -113,7 +115,12 @@ def bench_row(kind: str, ref: str, repeats: int, passes: int) -> dict[str, Any]:
     from solvers.codegen import controller_inputs
     from solvers.simulate import closed_loop
 
-    problem = load_problem(ref)
+    name, _, form = ref.partition("|")  # "problem|form": that controller.solver_options.qp_form
+    problem = load_problem(name)
+    if form:
+        from solvers.spec import apply_overrides
+
+        problem = apply_overrides(problem, {"controller.solver_options.qp_form": form})
     traj = closed_loop(problem)
     rows = controller_inputs(problem, traj)
     c_stats, py_stats = [], []

@@ -320,6 +320,12 @@ class OSQPOptions(Strict):
     scaling: int = Field(10, ge=0)
     time_limit: float = Field(0.0, ge=0, description="Seconds; 0 means none.")
     scale_qp: bool = Field(True, description="Scale inputs and the objective before OSQP (set-up only).")
+    qp_form: Literal["sparse", "condensed"] = Field(
+        "sparse",
+        description="The QP OSQP solves: sparse (states as variables tied by the dynamics; scales with "
+        "the horizon) or condensed (Bemporad's course: states eliminated, only the moves and the slack; "
+        "small and dense when there are few moves, as with a short control horizon). Set-up only.",
+    )
     accept_residual: float = Field(
         100.0,
         gt=0,

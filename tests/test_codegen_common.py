@@ -57,7 +57,7 @@ def test_zip_is_deterministic_and_refuses_escaping_paths() -> None:
     [
         ("quadrotor", {}, "controller.solver"),  # ipopt
         ("quadrotor:parnmpc", {}, "controller.solver"),
-        ("dc_servo", {"controller.solver": "lp"}, "controller.solver"),
+        ("dc_servo", {"controller.solver": "lp", "controller.solver_options": {}}, "controller.solver"),
         ("sliding_mode_ocp", {}, "controller.solver"),  # fesd
         ("diehl_ocp", {"controller.solver": "sqp_rti"}, "controller.mode"),
     ],

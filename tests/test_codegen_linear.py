@@ -14,10 +14,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from solvers import load_problem
+from solvers import design, load_problem
 from solvers.codegen import export
 from solvers.codegen.common import c_comment
 from solvers.simulate import closed_loop
+from solvers.spec import apply_overrides
 
 pytestmark = pytest.mark.skipif(
     shutil.which("gcc") is None or shutil.which("make") is None, reason="needs gcc and make"
@@ -40,15 +41,34 @@ def _make_check(folder: Path) -> float:
     return float(m.group(1))
 
 
-@pytest.mark.parametrize("ref", ["double_integrator", "dc_servo", "dc_servo:sine", "mass_spring:preview"])
+def _problem(case: str):
+    """A library reference, optionally with `|form` for controller.solver_options.qp_form."""
+    name, _, form = case.partition("|")
+    problem = load_problem(name)
+    return apply_overrides(problem, {"controller.solver_options.qp_form": form}) if form else problem
+
+
+# dc_servo's own QP is the condensed one (3 variables); `|sparse` exports its sparse QP (43)
+CASES = ["double_integrator", "dc_servo", "dc_servo:sine", "dc_servo|sparse", "mass_spring:preview", "double_integrator|condensed"]
+
+
+@pytest.mark.parametrize("ref", CASES)
 def test_bundle_replays_the_recorded_run(ref: str, tmp_path: Path) -> None:
-    problem = load_problem(ref)
+    problem = _problem(ref)
     traj = closed_loop(problem)
     bundle = export(problem, traj)
     folder = _extract(bundle, tmp_path)
     worst = _make_check(folder)
     assert worst <= 1e-6
     data = (folder / "src/mpc_data.h").read_text()
+    form = problem.controller.solver_options.get("qp_form", "sparse")
+    nz = int(re.search(r"#define NZ (\d+)", data).group(1))
+    assert nz == design(problem).qp.layout.nz and design(problem).qp.layout.form == form
+    assert f"controller's {form} QP" in (folder / "README.md").read_text()
+    if ref == "dc_servo":  # the condensed delta-u QP: 2 moves and the slack; plan = u_prev + increments
+        assert nz == 3 and "#define CUMSUM_MOVES 1" in data
+    if ref == "dc_servo|sparse":
+        assert nz == 43 and "#define CUMSUM_MOVES 0" in data
     if ref.startswith("dc_servo"):
         assert "#define KALMAN 1" in data  # Kalman filter (the servo gets no output integrator)
     if ref == "mass_spring:preview":  # previewed references and measured disturbances

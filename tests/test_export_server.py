@@ -27,7 +27,7 @@ def post_run(server, problem: str, **overrides) -> dict:
 
 def test_refusals_name_the_field(server) -> None:
     assert httpx.get(f"{server.url}/api/runs/nope/export.zip", timeout=30).status_code == 404
-    run = post_run(server, "dc_servo", **{"controller.solver": "lp"})
+    run = post_run(server, "dc_servo", **{"controller.solver": "lp", "controller.solver_options": {}})
     r = httpx.get(f"{server.url}/api/runs/{run['id']}/export.zip", timeout=60)
     assert r.status_code == 422
     item = r.json()["detail"][0]

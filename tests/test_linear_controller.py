@@ -403,3 +403,41 @@ def test_output_integrators_follow_the_toolbox_rule():
     assert list(design(load_problem(doc)).estimator.integrators) == [1]
     doc["controller"]["weights"]["outputs"] = [3.0, 1.0]
     assert list(design(load_problem(doc)).estimator.integrators) == [0]
+
+
+@pytest.mark.parametrize("ref", ["dc_servo", "tracking_example:rate_bounds", "afti16"])
+def test_condensed_and_sparse_qps_give_the_same_loop(ref):
+    """solver_options.qp_form: both forms describe one QP; the condensed controller's
+    predicted states are its model driven by its plan, and the loops agree to the solvers'
+    tolerance (1e-5 of each input's scale)."""
+    base = load_problem(ref)
+    runs = {}
+    for form in ("sparse", "condensed"):
+        p = apply_overrides(base, {"controller.solver_options.qp_form": form})
+        ctrl = design(p)
+        assert ctrl.qp.layout.form == form and (ctrl.qp.layout.x is None) == (form == "condensed")
+        samples = list(iter_closed_loop(p, controller=ctrl))
+        assert all(s.status == "solved" for s in samples), [s.status for s in samples if s.status != "solved"]
+        runs[form] = np.array([s.u for s in samples])
+        if form == "condensed":
+            m = ctrl.model
+            assert ctrl.qp.n_eq == 0 and ("slack", "eps", 0) not in ctrl.qp.row_info
+            for s in samples[:: max(1, len(samples) // 10)]:
+                x = np.asarray(s.predicted_x)[0]
+                for j, u in enumerate(np.asarray(s.predicted_u)):
+                    v = np.zeros(len(m.md))
+                    x = m.A @ x + m.B[:, m.mv] @ (u - (m.nominal.u[m.mv] if m.nominal is not None else 0)) + m.B[:, m.md] @ v
+                    if m.nominal is None:
+                        np.testing.assert_allclose(x, np.asarray(s.predicted_x)[j + 1], rtol=1e-9, atol=1e-9)
+    scale = np.array([max(1.0, float(np.max(np.abs(runs["sparse"][:, i])))) for i in range(runs["sparse"].shape[1])])
+    assert np.max(np.abs(runs["sparse"] - runs["condensed"]) / scale) < 1e-5
+
+
+def test_qp_form_is_set_up_only():
+    a = design(load_problem("dc_servo"))
+    with pytest.raises(RuntimeUpdateError) as err:
+        a.update({"controller.solver_options.qp_form": "sparse"})
+    assert err.value.issues[0][0] == "controller.solver_options.qp_form"
+    with pytest.raises(ProblemError) as err:
+        apply_overrides(load_problem("dc_servo"), {"controller.solver_options.qp_form": "dense"})
+    assert err.value.issues[0][0] == "controller.solver_options.qp_form"

@@ -39,6 +39,7 @@ import numpy as np
 import pytest
 
 from solvers import closed_loop, design, iter_closed_loop, load_problem
+from solvers.spec import apply_overrides
 
 CASES = [
     "tracking_example",
@@ -47,7 +48,20 @@ CASES = [
     "dc_servo",
     "afti16",
     "afti16:attack_bound",
+    # the other QP form (solver_options.qp_form) against the same reference: dc_servo's own
+    # form is the condensed one, so these check the sparse one there and the condensed one on
+    # the unstable AFTI-16 (condensing multiplies by A^N) and on rate bounds in the delta-u form
+    "dc_servo|sparse",
+    "afti16|condensed",
+    "tracking_example:rate_bounds|condensed",
 ]
+
+
+def _problem(case: str):
+    """A case is a library reference, optionally with `|form` for solver_options.qp_form."""
+    name, _, form = case.partition("|")
+    problem = load_problem(name)
+    return apply_overrides(problem, {"controller.solver_options.qp_form": form}) if form else problem
 
 CLARABEL_OPTS = {
     "tol_gap_abs": 1e-10,
@@ -375,7 +389,7 @@ class Run:
 
 
 def _run(name: str) -> Run:
-    problem = load_problem(name)
+    problem = _problem(name)
     ctrl = design(problem)
     ref = build_reference(problem, ctrl)
     sl = ctrl.design.theta_slices()
@@ -559,7 +573,7 @@ def test_slack_is_the_reference_slack(run: Run) -> None:
 
 def test_same_as_closed_loop(run: Run) -> None:
     """The loop checked here is the library's closed loop."""
-    traj = closed_loop(load_problem(run.name))
+    traj = closed_loop(_problem(run.name))
     np.testing.assert_array_equal(traj.u, run.array("u"))
     assert traj.status == [s.status for s in run.steps]
 
@@ -576,7 +590,7 @@ ACTIVE = {
 
 def test_constraints_become_active(run: Run) -> None:
     ref = run.ref
-    for group, name in ACTIVE.get(run.name, []):
+    for group, name in ACTIVE.get(run.name.partition("|")[0], []):
         b = next(b for b in ref.bounds if b.group == group and b.name == name)
         tol = 1e-6 * b.range
         if group == "inputs":

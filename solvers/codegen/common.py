@@ -167,6 +167,7 @@ static int read_row(FILE *f, double *row) {
 
 int main(int argc, char **argv) {
     const char *path = argc > 1 ? argv[1] : "test_vectors.csv";
+    int verbose = argc > 2 && strcmp(argv[2], "-v") == 0; /* a line per step */
     FILE *f = fopen(path, "r");
     if (!f) { fprintf(stderr, "cannot open %s\n", path); return 2; }
     int ch;
@@ -181,10 +182,13 @@ int main(int argc, char **argv) {
         const double *meas = row + 1, *ref = meas + MPC_NMEAS, *md = ref + MPC_NREF, *want = md + MPC_NMD;
         int status = mpc_step(ws, row[0], meas, ref, md, u);
         if (status < 0) { fprintf(stderr, "step %ld: status %d\n", n, status); return 1; }
+        double step_worst = 0.0;
         for (int i = 0; i < MPC_NU; i++) {
             double d = fabs(u[i] - want[i]);
+            if (!(d <= step_worst)) step_worst = d;
             if (!(d <= worst)) { worst = d; worst_k = n; }
         }
+        if (verbose) printf("step %ld status %d max |u - u_recorded| %.3e\n", n, status, step_worst);
         n++;
     }
     fclose(f);

@@ -4,14 +4,16 @@ Templates: plain Python string constants in this module (``GLUE_C``, ``CLOSED_LO
 the numbers go into ``src/mpc_data.h`` and ``examples/closed_loop.c`` through
 :func:`~solvers.codegen.common.c_array`, names only into comments.
 
-The QP is the controller's own sparse QP (the one LinearMPC sets up in OSQP, scaled as
-there), generated with ``solver.codegen(parameters="matrices")``: only that embedded mode
-keeps OSQP's rho adaptation (``parameters="vectors"`` compiles it out, and on dc_servo the
-iterates then drift from Python's). The exporter always takes the sparse form, whatever
-the size: the C run has to follow the Python run's ADMM iterates (same QP, same scaling,
-same rho updates, same warm starts), because on dc_servo about two steps in three apply an
-unpolished ADMM iterate (OSQP's polish is rejected there), and another QP (condensed) would
-converge to other points within the tolerance.
+The QP is the controller's own QP (the one LinearMPC sets up in OSQP, scaled as there),
+generated with ``solver.codegen(parameters="matrices")``: only that embedded mode keeps
+OSQP's rho adaptation (``parameters="vectors"`` compiles it out, and on dc_servo the
+iterates then drift from Python's). Its form is the controller's ``solver_options.qp_form``:
+the sparse QP (states as variables) by default, the condensed QP (moves and slack only) when
+the problem asks for it, as the library's dc_servo does (3 variables, 8 rows, against 43 and
+49 sparse). The exporter does not choose a form of its own: the C run has to follow the
+Python run's ADMM iterates (same QP, same scaling, same rho updates, same warm starts),
+because many steps apply an unpolished ADMM iterate, and a different QP would converge to
+other points within the tolerance (dc_servo: 1.3e-3 V between its sparse and condensed runs).
 
 Mirrored exactly (see solvers.linear.controller):
 * every OSQP setting (the generated workspace holds them; floats are re-set from exact
@@ -108,6 +110,28 @@ def _affine_map(ctrl: Any, loop: Any, dims: dict[str, int], na: int) -> tuple[np
     return M @ S, M @ s0
 
 
+def _plan_map(ctrl: Any, block_of_step: np.ndarray) -> bool:
+    """Whether the plan is u_prev plus summed increments (the condensed delta-u form) rather
+    than the moves themselves; checked against the controller's own U = Mz z + Mt theta."""
+    d = ctrl.design
+    nmv, nz = d.nmv, ctrl._nz
+    starts = ctrl._u_sl.start
+    cumsum = ctrl.qp.layout.form == "condensed" and d.delta_form
+    Mz = np.zeros((d.N * nmv, nz))
+    Mt = np.zeros((d.N * nmv, d.ntheta))
+    up = d.theta_slices()["u_prev"].start
+    for j in range(d.N):
+        for i in range(nmv):
+            blocks = range(block_of_step[j] + 1) if cumsum else [block_of_step[j]]
+            for b in blocks:
+                Mz[j * nmv + i, starts + b * nmv + i] = 1.0
+            if cumsum:
+                Mt[j * nmv + i, up + i] = 1.0
+    if not (np.array_equal(Mz, ctrl._U_z) and np.array_equal(Mt, ctrl._U_t)):
+        raise RuntimeError("the controller's input map is not the one the exporter's glue implements")
+    return cumsum
+
+
 def _csr(G: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     ptr, cols, vals = [0], [], []
     for row in G:
@@ -162,6 +186,7 @@ def generate(problem: Any, rows: list[dict[str, Any]]) -> KindExport:
     nz, nc = ctrl._nz, len(ctrl._lo)
     gp, gc, gv = _csr(G)
     block_of_step = np.concatenate([[b] * length for b, length in enumerate(d.blocks)])
+    cumsum = _plan_map(ctrl, block_of_step)
     shift = bool(o.shift_warm_start and o.warm_starting)
 
     def mat(name: str, M: np.ndarray) -> str:
@@ -173,7 +198,7 @@ def generate(problem: Any, rows: list[dict[str, Any]]) -> KindExport:
         f"#define NZ {nz}\n#define NC {nc}\n#define NA {na}\n#define NMV {d.nmv}\n#define NMDV {d.nmd}",
         f"#define NH {d.N}\n#define NNZP {len(Pv)}\n#define NNZA {len(Av)}\n#define NPAR {G.shape[1]}",
         f"#define KALMAN {int(kalman)}\n#define POLISH {int(o.polishing)}\n#define SHIFT_WARM {int(shift)}",
-        f"#define U_START {ctrl._u_sl.start}\n#define POLISH_REFINE {5}",
+        f"#define U_START {ctrl._u_sl.start}\n#define POLISH_REFINE {int(ctrl.solver.settings.polish_refine_iter)}\n#define CUMSUM_MOVES {int(cumsum)}",
         f"#define RHO0 {c_double(o.rho)}\n#define ACCEPT_RES {c_double(o.accept_residual * o.eps_abs)}",
         f"#define ST_SOLVED {STATUS_CODES['solved']}\n#define ST_INACCURATE {STATUS_CODES['solved_inaccurate']}",
         f"#define ST_MAX_ITER {STATUS_CODES['max_iter']}\n#define ST_FALLBACK {STATUS_CODES['fallback']}",
@@ -244,6 +269,16 @@ def generate(problem: Any, rows: list[dict[str, Any]]) -> KindExport:
         eps=o.eps_abs,
         maxit=o.max_iter,
         polish="on" if o.polishing else "off",
+        form=ctrl.qp.layout.form,
+        form_why=(
+            "The form is the problem's `controller.solver_options.qp_form`: condensed, the states "
+            "eliminated (X = Phi x + Gamma U), the moves"
+            + (" as increments on the previous input" if cumsum else "")
+            + " and the slack the only variables, small and dense."
+            if ctrl.qp.layout.form == "condensed"
+            else "The form is the problem's `controller.solver_options.qp_form` (sparse, the default: "
+            "the states are variables tied by the dynamics rows; `condensed` is smaller when there are few moves)."
+        ),
     )
     return KindExport(
         files=files,
@@ -255,7 +290,7 @@ def generate(problem: Any, rows: list[dict[str, Any]]) -> KindExport:
         ts=float(problem.controller.ts),
         tolerance=1e-6,
         readme=readme,
-        solver="OSQP 1.x generated code, sparse QP",
+        solver=f"OSQP 1.x generated code, {ctrl.qp.layout.form} QP",
         extra={"nz": nz, "nc": nc},
     )
 
@@ -291,11 +326,10 @@ def _closed_loop_c(problem: Any, loop: Any, ctrl: Any, dims: dict[str, int]) -> 
 
 README = """## Controller (linear, OSQP)
 
-The QP is the controller's sparse QP ({nz} variables, {nc} constraints; P with {nnzp} and A
+The QP is the controller's {form} QP ({nz} variables, {nc} constraints; P with {nnzp} and A
 with {nnza} stored entries), solved by OSQP's generated code (`src/osqp/`, embedded mode 2:
-`parameters="matrices"`, which keeps rho adaptation). The sparse form is used whatever the
-size: the C run follows the Python run's ADMM iterates, so it must be the same QP with the
-same scaling. Settings as in Python: rho {rho} adapted every 50 iterations (by count, not
+`parameters="matrices"`, which keeps rho adaptation). {form_why} The C run follows the Python
+run's ADMM iterates, so it is the same QP with the same scaling. Settings as in Python: rho {rho} adapted every 50 iterations (by count, not
 time), eps_abs {eps}, eps_rel 0, max_iter {maxit}, duality-gap test off, polish {polish}
 (OSQP's embedded code has no polish: `src/mpc_linear.c` carries OSQP's, 5 refinement steps).
 The adapted rho carries over between steps; each solve is warm-started from the previous
@@ -599,8 +633,15 @@ int mpc_step(mpc_workspace *ws, double t, const double *meas, const double *ref,
     if (usable) {
         for (int j = 0; j < NH; j++)
             for (int i = 0; i < NMV; i++) {
+#if CUMSUM_MOVES
+                /* condensed delta-u form: u_j = u_prev + the increments of the blocks begun by j */
+                double a = ws->u_prev[i];
+                for (int b = 0; b <= BLOCK_OF_STEP[j]; b++) a += x[U_START + b * NMV + i] * DZ[U_START + b * NMV + i];
+                ws->plan[j * NMV + i] = a;
+#else
                 int zi = U_START + BLOCK_OF_STEP[j] * NMV + i;
                 ws->plan[j * NMV + i] = x[zi] * DZ[zi];
+#endif
             }
         ws->have_plan = 1;
         for (int i = 0; i < NMV; i++) ud[i] = ws->plan[i];

@@ -1,6 +1,8 @@
 """The OSQP linear MPC controller (MPC Toolbox parity).
 
-The sparse QP of :mod:`solvers.linear.qp` is set up in OSQP once; each step only changes
+The QP of :mod:`solvers.linear.qp` in the form ``solver_options.qp_form`` says (sparse by
+default; condensed, the states eliminated, when there are few moves: dc_servo's is 3 variables
+and 8 rows against 43 and 49) is set up in OSQP once; each step only changes
 vectors (q, l, u) and warm-starts. ``update`` changes weights and bounds by updating matrix
 values in place (the sparsity pattern is fixed at set-up to cover every weight, including
 zero ones), so live tuning never re-factors from scratch unless a change adds structure
@@ -30,7 +32,7 @@ adaptive_rho, eps_abs, eps_rel, max_iter, polishing, warm_starting, time_limit f
 ``solver_options`` (OSQPOptions; defaults rho 0.1, adaptive rho on, scaling 10, eps_abs 1e-6,
 eps_rel 0, max_iter 200000, polishing on, warm start on, no time limit), and fixed here:
 check_dualgap = False, adaptive_rho_interval = 50 (rho adapted by iteration count, never by
-time, so runs are reproducible), polish_refine_iter = 5; everything else at OSQP 1.1's
+time, so runs are reproducible), polish_refine_iter = 5 (30 on the condensed QP); everything else at OSQP 1.1's
 defaults (sigma 1e-6, alpha 1.6, adaptive_rho_tolerance 5, check_termination 25, delta 1e-6,
 scaled_termination off). The solver keeps its adapted rho from one step to the next (OSQP's
 behaviour; a rebuild resets it to ``rho``). The QP's own scaling (``_scaled``) and the
@@ -58,6 +60,8 @@ x0 and u_prev. Bounds and input targets are shifted where the QP is built (solve
 
 from __future__ import annotations
 
+import contextlib
+import io
 import math
 import time
 from abc import ABC, abstractmethod
@@ -94,12 +98,29 @@ _STATUS = {
 _FALLBACK_REASON = {3: "infeasible", 4: "infeasible", 5: "failed", 6: "failed", 7: "not_converged", 8: "not_converged", 9: "failed", 10: "failed", 11: "failed"}
 
 
+class _Discard(io.TextIOBase):
+    def write(self, s: str) -> int:
+        return len(s)
+
+
+_DISCARD = _Discard()
+
 #: OSQP settings fixed by the controller (not in solver_options; see the module docstring)
 _FIXED_SETTINGS: dict[str, Any] = {
     "polish_refine_iter": 5,
     "check_dualgap": False,
     "adaptive_rho_interval": 50,
 }
+
+
+def _refine_iter(qp: QP) -> int:
+    """Iterative-refinement steps of OSQP's polish: 5 (OSQP's default is 3) on the sparse QP;
+    POLISH_REFINE_CONDENSED on the condensed one, whose dense reduced KKT system is worse
+    conditioned, so that the delta-regularized solve is refined to the KKT point itself."""
+    return POLISH_REFINE_CONDENSED if qp.layout.form == "condensed" else 5
+
+
+POLISH_REFINE_CONDENSED = 30
 
 
 def _runtime_settings(o: OSQPOptions) -> dict[str, Any]:
@@ -293,6 +314,12 @@ class LinearMPC(LinearControllerBase):
         d.rho = design.rho if design.rho > 0 else 1.0
         return d
 
+    def _build_qp(self, design: Design) -> QP:
+        """The sparse QP as it always was; the condensed one without the degenerate eps >= 0 row
+        (see build_qp), whose zero multiplier made the polish's active-set guess a coin toss."""
+        form = self.options.qp_form
+        return build_qp(design, form, slack_row=form == "sparse")
+
     def _scaled(self, qp: QP) -> tuple[sp.csc_matrix, np.ndarray, sp.csc_matrix, float]:
         lay = qp.layout
         dz = np.ones(lay.nz)
@@ -314,8 +341,8 @@ class LinearMPC(LinearControllerBase):
 
     def _build(self, design: Design) -> None:
         self.design = design
-        self.qp = qp = build_qp(design, "sparse")
-        pat_qp = build_qp(self._pattern_design(design), "sparse")
+        self.qp = qp = self._build_qp(design)
+        pat_qp = self._build_qp(self._pattern_design(design))
         P, dz, A, c = self._scaled(qp)
         Ppat, _, Apat, _ = self._scaled(pat_qp)
         self._Ppat = _pattern_union(P, Ppat)
@@ -339,7 +366,7 @@ class LinearMPC(LinearControllerBase):
             adaptive_rho=o.adaptive_rho,
             scaling=o.scaling,
             verbose=False,
-            **_FIXED_SETTINGS,
+            **{**_FIXED_SETTINGS, "polish_refine_iter": _refine_iter(qp)},
             **_runtime_settings(o),
         )
         self.ntheta = design.ntheta
@@ -353,6 +380,13 @@ class LinearMPC(LinearControllerBase):
             j += length
         self._T = T
         self._u_sl, self._x_sl, self._eps = lay.u, lay.x, lay.eps
+        self._quiet = qp.n_eq == 0
+        # the plan and the predicted states as affine maps of (z, theta): in the sparse form U
+        # reads z's moves and X is z's states; in the condensed form U may be increments
+        # summed onto u_prev and X = Phi x + Gamma U (+ Gamma_v V)
+        self._U_z, self._U_t = qp.U.Mz.toarray(), qp.U.Mt.toarray()
+        self._X_z = None if lay.x is not None else qp.X.Mz.toarray()
+        self._X_t = None if lay.x is not None else qp.X.Mt.tocsr()
         self._shift_x, self._shift_y = self._shift_maps(qp)
         self._warm: tuple[np.ndarray, np.ndarray] | None = None
 
@@ -409,7 +443,14 @@ class LinearMPC(LinearControllerBase):
         if self._warm is not None:
             xw, yw = self._warm
             self.solver.warm_start(x=xw[self._shift_x], y=yw[self._shift_y])
-        res = self.solver.solve(raise_error=False)
+        if self._quiet:
+            # OSQP's extension prints "Polishing not needed - no active set detected" through
+            # sys.stdout whatever `verbose` says; a condensed QP with no bound active (no
+            # equality rows) hits it on every unconstrained step
+            with contextlib.redirect_stdout(_DISCARD):
+                res = self.solver.solve(raise_error=False)
+        else:
+            res = self.solver.solve(raise_error=False)
         info_o = res.info
         code = int(info_o.status_val)
         status = _STATUS.get(code)
@@ -433,15 +474,17 @@ class LinearMPC(LinearControllerBase):
             ok_res = math.isfinite(prim) and prim <= self.options.accept_residual * self.options.eps_abs
             usable = bool(ok_res and z is not None and np.all(np.isfinite(z)))
         if usable and status is not None and z is not None:
-            ub = z[self._u_sl].reshape(-1, self._nmv)
-            plan = self._T @ ub
+            plan = (self._U_z @ z + self._U_t @ th).reshape(self._N, self._nmv)
             u = plan[0].copy()
             self._plan = plan
             cost = float(info_o.obj_val) / self._c + 0.5 * float(th @ self._Y @ th)
             predicted_x = np.empty((self._N + 1, self._n))
             predicted_x[0] = x
-            predicted_x[1:] = z[self._x_sl].reshape(self._N, self._n)
-            slack = float(z[self._eps]) if self._eps is not None else 0.0
+            if self._X_z is None:
+                predicted_x[1:] = z[self._x_sl].reshape(self._N, self._n)
+            else:
+                predicted_x[1:] = (self._X_z @ z + self._X_t @ th).reshape(self._N, self._n)
+            slack = max(float(z[self._eps]), 0.0) if self._eps is not None else 0.0  # >= 0 at the optimum
             if self.options.shift_warm_start and self.options.warm_starting:
                 self._warm = (res.x, res.y)
         else:
@@ -470,14 +513,14 @@ class LinearMPC(LinearControllerBase):
     def update(self, overrides: Mapping[str, Any]) -> dict[str, Any]:
         """Change run-time parameters (weights, bounds, targets, terminal weight, solver
         tolerances) from the next step on; refuses paths that need a new design."""
-        check_runtime_paths(overrides, ("controller.solver_options.scale_qp",))
+        check_runtime_paths(overrides, ("controller.solver_options.scale_qp", "controller.solver_options.qp_form"))
         new_problem = apply_overrides(self.problem, overrides)
         assert isinstance(new_problem, LinearProblem)
         new_opts = OSQPOptions.model_validate(new_problem.controller.solver_options)
         if new_opts.scale_qp != self.options.scale_qp:
             raise RuntimeUpdateError("cannot be changed in a running controller (start a new run)", "controller.solver_options.scale_qp")
         design = make_design(new_problem, self.model)
-        qp = build_qp(design, "sparse")
+        qp = self._build_qp(design)
         P, dz, A, c = self._scaled(qp)
         Pv = _values_on(P, self._Ppat)
         Av = _values_on(A, self._Apat)

@@ -477,7 +477,13 @@ class QP:
     X: Aff
 
 
-def build_qp(design: Design, form: str = "sparse") -> QP:
+def build_qp(design: Design, form: str = "sparse", slack_row: bool = True) -> QP:
+    """The QP of ``design`` in ``form`` (sparse | condensed). ``slack_row = False`` leaves out
+    the row eps >= 0: under the quadratic slack penalty it is redundant (a negative eps only
+    tightens the soft rows and costs more, so the optimum has eps >= 0 without it) and, when no
+    soft bound is violated, it is active with a zero multiplier, a degenerate row on which an
+    active-set guess (OSQP's polish) flips with rounding. A linear slack penalty (the LP) needs it.
+    """
     layout, U, dU, X, Y, eq, th = _expressions(design, form)
     N, n, nmv, ny = design.N, design.n, design.nmv, design.ny
     nz, nt = layout.nz, design.ntheta
@@ -583,7 +589,7 @@ def build_qp(design: Design, form: str = "sparse") -> QP:
             lo.append(np.full(k, b_lo))
             hi.append(np.full(k, b_hi))
             info += [(b.group, b.name, j) for j in steps]
-    if layout.eps is not None:
+    if layout.eps is not None and slack_row:
         rows_z.append(epscol)
         rows_t.append(sp.csr_matrix((1, nt)))
         lo.append(np.zeros(1))
