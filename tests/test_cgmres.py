@@ -164,8 +164,9 @@ def test_halving_the_difference_step(kmax: int) -> None:
     """0.5 s of the closed loop with fd_step 1e-8 and 5e-9. With the sample's kmax = 5 the states
     and the cost agree to < 1e-6, the inputs too except while the input runs onto its bound
     (0.1-0.2 s): there GMRES(5) leaves a residual of ~6 % of its right side, ||F|| grows to
-    ~1e-2 and the inputs are only fixed to ~1e-3 by either run (they differ by 1.1e-3). With
-    kmax = 10 everything agrees to < 1e-5."""
+    ~1e-2 and the inputs are only fixed to ~1e-2 by either run (they differ by 5.8e-3; the
+    same run with BLAS's inner products instead of sequential sums differs from this one by
+    6.0e-3 there, 3e-9 in the median). With kmax = 10 everything agrees to < 1e-5."""
     trs = [closed_loop(damper(duration=0.5, fd_step=h, kmax=kmax)) for h in (1e-8, 5e-9)]
     du = np.abs(trs[0].u - trs[1].u)[:, 0]
     dx = np.max(np.abs(trs[0].x - trs[1].x))
@@ -176,7 +177,7 @@ def test_halving_the_difference_step(kmax: int) -> None:
     assert dx < 1e-4
     assert abs(cost(trs[0], TS) - cost(trs[1], TS)) < 1e-6
     assert du[~ramp].max() < 1e-4
-    assert du.max() < (5e-3 if kmax == 5 else 1e-4)
+    assert du.max() < (1e-2 if kmax == 5 else 1e-4)
 
 
 def test_multiple_shooting_same_closed_loop(single: Any, multiple: Any) -> None:
@@ -186,16 +187,17 @@ def test_multiple_shooting_same_closed_loop(single: Any, multiple: Any) -> None:
     2.5e-6 apart, cost 2e-7 relative; the inputs 7e-8 in the median and 2e-5 at 95 % of the
     steps, but ~1e-3 at the ~50 steps where the input runs onto or off its bound (0.13-0.15 s,
     2.26-2.52 s), where GMRES(5) leaves a few % of residual, ||F|| nears 1e-2 and the inputs are
-    fixed only to ~1e-3 by either method (measured 1.3e-3). So: states 1e-4, cost 1e-5, inputs
-    1e-6 in the median, 1e-4 at 95 % of the steps and 5e-3 at all; a wrong condensing (an error
-    of order one in the directions) fails these by far."""
+    fixed only to ~1e-2 by either method (measured 5.9e-3; a change of the order of the GMRES
+    sums alone moves them by 6.0e-3). So: states 1e-4, cost 1e-5, inputs 1e-6 in the median,
+    1e-4 at 95 % of the steps and 1e-2 at all; a wrong condensing (an error of order one in the
+    directions) fails these by far."""
     ms = multiple
     assert set(ms.status) == {"solved"}
     J_s, J_m = cost(single, TS), cost(ms, TS)
     assert abs(J_m - J_s) <= 1e-5 * J_s
     assert np.max(np.abs(ms.x - single.x)) < 1e-4
     du = np.abs(ms.u - single.u)[:, 0]
-    assert np.median(du) < 1e-6 and np.percentile(du, 95) < 1e-4 and du.max() < 5e-3
+    assert np.median(du) < 1e-6 and np.percentile(du, 95) < 1e-4 and du.max() < 1e-2
     raw = raw_first_inputs(ms)
     assert raw.min() >= -1e-3 and raw.max() <= 1 + 1e-3
     late = ms.t >= 1.0
@@ -221,7 +223,9 @@ def test_fischer_burmeister_keeps_the_bounds(single: Any) -> None:
 
 def test_hand_written_dummy_as_an_equality(single: Any) -> None:
     """The sample's own form: the dummy u2 as a second input, (u1 - 1/2)^2 + u2^2 = 1/4 as an
-    equality path constraint (a multiplier only) and -0.01 u2 in L: the same closed loop."""
+    equality path constraint (a multiplier only) and -0.01 u2 in L: the same closed loop, the
+    inputs to 1e-5 at 95 % of the steps and 1e-2 where the input runs onto its bound (there
+    the inputs are fixed only to ~1e-2; see test_halving_the_difference_step)."""
     p = apply_overrides(
         damper(duration=2.0),
         {
@@ -235,7 +239,9 @@ def test_hand_written_dummy_as_an_equality(single: Any) -> None:
     assert set(tr.status) == {"solved"}
     n = len(tr.t)
     assert np.max(np.abs(tr.x - single.x[:n])) < 1e-3
-    assert np.max(np.abs(tr.u[:, 0] - single.u[:n, 0])) < 1e-3
+    du = np.abs(tr.u[:, 0] - single.u[:n, 0])
+    print(f"hand-written dummy vs built-in: median {np.median(du):.1e}, p95 {np.percentile(du, 95):.1e}, max {du.max():.1e}")
+    assert np.percentile(du, 95) < 1e-4 and du.max() < 1e-2
     assert np.max(tr.info["constraint_violation"]) < 1e-2
 
 

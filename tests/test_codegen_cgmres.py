@@ -56,16 +56,15 @@ def test_bundle_layout_and_no_names_in_c(bundle: tuple[Path, object]) -> None:
 
 
 def test_replay_of_the_recorded_run(bundle: tuple[Path, object]) -> None:
+    """The C repeats the Python controller's arithmetic (sequential sums, the same elimination
+    in the Newton start, CasADi's generated F): the inputs are equal to the last bit over the
+    whole run, including the windows where the input sits at its bound and C/GMRES amplifies
+    any rounding difference by up to 1e11."""
     root, b = bundle
+    assert b.kind.tolerance == 1e-5  # type: ignore[attr-defined]
     code, n, worst = _replay(root, "test_vectors.csv")
     assert n == 20000 and code == 0
-    assert worst <= b.kind.tolerance  # type: ignore[attr-defined]
-    # before the first sensitive window (the input reaches its bound at t ~ 0.12 s) the C
-    # follows the Python controller to rounding: the Newton start and 110 continuation updates
-    lines = (root / "test_vectors.csv").read_text().splitlines()
-    (root / "first.csv").write_text("\n".join(lines[:111]) + "\n")
-    code, n, worst = _replay(root, "first.csv")
-    assert code == 0 and n == 110 and worst <= 1e-7
+    assert worst == 0.0
 
 
 def test_a_perturbed_vector_fails(bundle: tuple[Path, object]) -> None:

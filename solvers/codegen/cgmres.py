@@ -45,21 +45,23 @@ from .common import KindExport, c_array, c_comment, c_double
 
 GEN = "cgmres_gen"
 
-#: the replay test's tolerance: not the 1e-5 of the issue (see SENSITIVITY)
-TOLERANCE = 5e-3
+#: the replay test's tolerance (the issue's 1e-5; the measured difference is 0, see EXACTNESS)
+TOLERANCE = 1e-5
 
-SENSITIVITY = """
-### Why the replay tolerance is 5e-3
+EXACTNESS = """
+### Why the C inputs equal the recorded ones exactly
 
-Over most of a run the C inputs agree with the recorded (Python) ones to about 1e-8 (the
-CasADi-generated F is evaluated with the same operations; the sums of the GMRES differ from
-numpy's BLAS in rounding only). But while an input sits near its bound (a dummy input near 0)
-the recorded controller itself amplifies rounding: on semi_active_damper (kmax = 5,
-zeta = 1/ts) a relative perturbation of 1e-15 of one measurement at t = 0.05 s moves the
-Python controller's inputs by 1.5e-4 (kmax = 10: 1.3e-6). Measured here between this C and the
-recorded run: max |u_C - u_recorded| = 1.2e-3, at 333 of 20 000 samples above 1e-5, in the
-windows t = 0.117..0.160 s and 2.19..2.7 s; elsewhere at most 1.9e-6 (t = 6.4 s, the input
-near its lower bound) and mostly about 1e-8.
+While an input sits near its bound (a dummy input near 0) C/GMRES amplifies rounding: on
+semi_active_damper (kmax = 5, zeta = 1/ts) a relative change of 1e-15 of one measurement moves
+the inputs by up to 1.5e-4. So the C does the Python controller's arithmetic operation for
+operation: F is CasADi's generated code for the controller's own function (the same operations
+as CasADi's virtual machine in Python), every inner product and linear combination of the GMRES
+is summed left to right from zero in both (Python: `numpy.add.accumulate`, not BLAS), the Givens
+radius is sqrt(a^2 + b^2) in both, the first sample's Newton step solves with the same Gaussian
+elimination (partial pivoting, the same order of operations) instead of LAPACK's, and the
+horizon uses libm's exp in both. Build flags must not contract a*b + c into FMA instructions
+(the Makefile's -std=c99 turns gcc's contraction off; no -ffast-math). Measured when this code
+was written: max |u_C - u_recorded| = 0 over the 20 000 samples of semi_active_damper.
 """
 
 
@@ -241,7 +243,7 @@ Full-state feedback: the measurements are the state.
         dims={"nx": nx, "nu": nu, "nmeas": nmeas, "nref": nref, "nmd": nmd},
         ts=ctrl.ts,
         tolerance=TOLERANCE,
-        readme=readme + SENSITIVITY,
+        readme=readme + EXACTNESS,
         solver="C/GMRES",
         extra={"nU": ctrl.nU, "kmax": ctrl.kmax},
     )
@@ -473,7 +475,7 @@ static int gmres(mpc_workspace *ws, const double *b, double *x) {
             col[i + 1] = -sn[i] * a + cs[i] * c_;
         }
         double a = col[j];
-        double d = hypot(a, hn);
+        double d = sqrt(a * a + hn * hn); /* as the Python controller: not hypot */
         if (d == 0.0 || !isfinite(d)) break;
         double c = a / d, s = hn / d;
         cs[j] = c;

@@ -130,6 +130,64 @@ class _Buffered:
         self.trigger()
 
 
+def _dot(a: np.ndarray, b: np.ndarray) -> float:
+    """a'b summed left to right (add.accumulate is sequential by definition): the sum a C
+    loop ``s += a[i] * b[i]`` from s = 0 computes, bit for bit. BLAS's dot (several
+    accumulators, FMA) rounds differently, and near an input bound C/GMRES amplifies a
+    last-bit difference by up to 1e11 (see solvers.codegen.cgmres)."""
+    if a.size == 0:
+        return 0.0
+    return float(np.add.accumulate(a * b)[-1])
+
+
+def _norm(a: np.ndarray) -> float:
+    return math.sqrt(_dot(a, a))
+
+
+def _dots(V: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """V[i]'w for every row, each summed left to right (as :func:`_dot`)."""
+    return np.add.accumulate(V * w, axis=1)[:, -1]
+
+
+def _combine(coef: list[float] | np.ndarray, V: np.ndarray, n: int) -> np.ndarray:
+    """sum_i coef[i] V[i], accumulated from zero in the order of i (as the C loop does)."""
+    k = len(coef)
+    P = np.empty((k + 1, n))
+    P[0] = 0.0
+    np.multiply(np.asarray(coef, float)[:, None], V[:k], out=P[1:])
+    return np.add.accumulate(P, axis=0)[-1]
+
+
+def _lu_solve(J: np.ndarray, rhs: np.ndarray) -> np.ndarray:
+    """J x = rhs by Gaussian elimination with partial pivoting (the first largest pivot), in
+    the order of operations of the exported C (solvers.codegen.cgmres); a zero pivot leaves
+    its component at 0. Replaces LAPACK's blocked LU so that the Newton solve of the first
+    sample is reproducible in C bit for bit."""
+    J = np.array(J, dtype=float)
+    x = np.array(rhs, dtype=float)
+    n = x.size
+    for k in range(n):
+        p = k + int(np.argmax(np.abs(J[k:, k])))
+        if p != k:
+            J[[k, p]] = J[[p, k]]
+            x[k], x[p] = x[p], x[k]
+        d = J[k, k]
+        if d == 0.0:
+            continue
+        L = J[k + 1 :, k] / d
+        rows = np.flatnonzero(L != 0.0)
+        if rows.size:
+            r = rows + k + 1
+            J[r, k] = L[rows]
+            J[np.ix_(r, np.arange(k + 1, n))] -= np.outer(L[rows], J[k, k + 1 :])
+            x[r] -= L[rows] * x[k]
+    for i in range(n - 1, -1, -1):
+        acc = float(np.subtract.accumulate(np.concatenate(([x[i]], J[i, i + 1 :] * x[i + 1 :])))[-1])
+        d = J[i, i]
+        x[i] = 0.0 if d == 0.0 else acc / d
+    return x
+
+
 def _gmres(
     matvec: Callable[[np.ndarray], np.ndarray],
     b: np.ndarray,
@@ -139,9 +197,12 @@ def _gmres(
 ) -> tuple[np.ndarray, float, int]:
     """GMRES(kmax) from x0 on A x = b (V: work array of at least (kmax + 1, n)): (x, ||b - A x||
     as the rotations estimate it, iterations). Classical Gram-Schmidt, repeated when it loses
-    more than 30 % of the norm (Daniel, Gragg, Kaufman, Stewart), Givens rotations."""
+    more than 30 % of the norm (Daniel, Gragg, Kaufman, Stewart), Givens rotations. Every sum
+    is sequential (:func:`_dot`, :func:`_combine`) and the rotation's radius is
+    sqrt(a^2 + b^2), so the exported C repeats the arithmetic exactly."""
+    n = b.size
     r = b - matvec(x0)
-    beta = math.sqrt(float(r @ r))
+    beta = _norm(r)
     if not math.isfinite(beta):
         return np.full_like(x0, np.nan), float("nan"), 0
     if beta == 0.0:
@@ -155,16 +216,15 @@ def _gmres(
     k = 0
     for j in range(kmax):
         w = matvec(V[j])
-        Vj = V[: j + 1]
-        n_before = math.sqrt(float(w @ w))
-        h = Vj @ w
-        w = w - h @ Vj
-        hn = math.sqrt(float(w @ w))
+        n_before = _norm(w)
+        h = _dots(V[: j + 1], w)
+        w = w - _combine(h, V, n)
+        hn = _norm(w)
         if hn < 0.7 * n_before:
-            h2 = Vj @ w
-            w -= h2 @ Vj
+            h2 = _dots(V[: j + 1], w)
+            w -= _combine(h2, V, n)
             h += h2
-            hn = math.sqrt(float(w @ w))
+            hn = _norm(w)
         col = h.tolist()
         col.append(hn)
         for i in range(j):
@@ -172,7 +232,7 @@ def _gmres(
             col[i] = cs[i] * a + sn[i] * c_
             col[i + 1] = -sn[i] * a + cs[i] * c_
         a = col[j]
-        d = math.hypot(a, hn)
+        d = math.sqrt(a * a + hn * hn)
         if d == 0.0 or not math.isfinite(d):
             break
         c, s = a / d, hn / d
@@ -195,7 +255,7 @@ def _gmres(
         for jj in range(i + 1, k):
             acc -= R[jj][i] * y[jj]
         y[i] = acc / R[i][i]
-    return x0 + np.asarray(y) @ V[:k], abs(g[k]), k
+    return x0 + _combine(y, V, n), abs(g[k]), k
 
 
 class CGMRES(NonlinearMPCBase):
@@ -569,7 +629,7 @@ class CGMRES(NonlinearMPCBase):
         if self._Fmap is None:
             self._Fmap = self.single_fn.map(nU)
         F = self._eval_init(U)
-        nf = float(np.sqrt(F @ F))
+        nf = _norm(F)
         it = 0
         while it < o.initial_iterations and nf > o.initial_tol and np.isfinite(nf):
             it += 1
@@ -578,14 +638,11 @@ class CGMRES(NonlinearMPCBase):
             Z[:nU] = U[:, None] + np.diag(step)
             cols = np.asarray(self._Fmap(Z, self.pi0)[0], float)
             Jac = (cols - F[:, None]) / step[None, :]
-            try:
-                dU = np.linalg.solve(Jac, -F)
-            except np.linalg.LinAlgError:
-                dU = np.linalg.lstsq(Jac, -F, rcond=None)[0]
+            dU = _lu_solve(Jac, -F)
             a = 1.0
             while True:
                 Ft = self._eval_init(U + a * dU)
-                nt = float(np.sqrt(Ft @ Ft))
+                nt = _norm(Ft)
                 if (np.isfinite(nt) and nt <= (1.0 - 1e-4 * a) * nf) or a < 1e-6:
                     break
                 a *= 0.5
@@ -626,7 +683,7 @@ class CGMRES(NonlinearMPCBase):
         B0()
         F0 = B0.res[0].copy()
         xdot = B0.res[1].copy()
-        nf0 = float(np.sqrt(F0 @ F0))
+        nf0 = _norm(F0)
         T1 = T + h * cont.horizon_rate(t)
         z1[:] = z0
         z1[nU + nY : nU + nY + nx] += h * xdot
@@ -645,7 +702,7 @@ class CGMRES(NonlinearMPCBase):
             res1 = B1.res[0]
 
             def matvec(v: np.ndarray) -> np.ndarray:
-                n = float(np.sqrt(v @ v))
+                n = _norm(v)
                 if n == 0.0:
                     return np.zeros(nU)
                 np.multiply(v, h / n, out=z1U)
@@ -699,14 +756,14 @@ class CGMRES(NonlinearMPCBase):
         if varying:
             self._fill(self.pi0, t2, T2, ts)
         B0()
-        nf = float(np.sqrt(B0.res[0] @ B0.res[0]))
+        nf = _norm(B0.res[0])
         Um = U_new.reshape(self.N, self.m)
         info.update(
             {
                 "F_norm": nf,
                 "F_norm_before": nf0,
                 "gmres_residual": gres,
-                "gmres_rhs_norm": float(np.sqrt(b @ b)),
+                "gmres_rhs_norm": _norm(b),
                 "horizon_T": T,
                 "constraint_violation": viol,
             }

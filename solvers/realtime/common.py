@@ -17,6 +17,7 @@ refused by :func:`check_realtime` with the field path.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -65,13 +66,13 @@ class ContinuousOCP:
         """T(t): the growing horizon, or T."""
         if self.alpha <= 0:
             return self.T
-        return self.T * (1.0 - float(np.exp(-self.alpha * t)))
+        return self.T * (1.0 - math.exp(-self.alpha * t))  # libm's exp, as the exported C
 
     def horizon_rate(self, t: float) -> float:
         """dT/dt."""
         if self.alpha <= 0:
             return 0.0
-        return self.T * self.alpha * float(np.exp(-self.alpha * t))
+        return self.T * self.alpha * math.exp(-self.alpha * t)
 
     @staticmethod
     def weight_vector(weights: dict[str, np.ndarray]) -> np.ndarray:
