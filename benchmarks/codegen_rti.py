@@ -5,14 +5,17 @@ through mpc_step in a small timing program (clock_gettime around each call), the
 RTIMPC (OSQP, the variant's configuration) through Controller.step. Repeats are interleaved
 (C, Python, C, ...); per-step medians and p95 over the samples after the first (the first is
 the initialization: Ipopt in Python, SQP iterations in C), then the median over repeats.
-Prints the compiler flags and the C's agreement with the recorded inputs.
+The same bundle built with -DMPC_RTI_NO_PDAS (the Riccati interior point method solving every
+QP, without the active-set method in front) runs interleaved too. Prints the compiler flags
+and each C build's agreement with the recorded inputs.
 
-    .venv/bin/python -m benchmarks.codegen_rti [--repeats 10]
+    .venv/bin/python benchmarks/codegen_rti.py [--repeats 10] [--opt=FLAGS]
 """
 
 from __future__ import annotations
 
 import argparse
+import shutil
 import subprocess
 import tempfile
 import time
@@ -52,11 +55,25 @@ def main() -> None:
             check=True,
         )
         replay = subprocess.run(["./replay", "test_vectors.csv"], cwd=root, capture_output=True, text=True).stdout
-        c_stats, py_stats = [], []
+        # the same bundle with the interior point method alone (-DMPC_RTI_NO_PDAS), interleaved
+        ipm = Path(d) / "ipm"
+        shutil.copytree(root, ipm)
+        for f in ("src/mpc_rti.o", "libmpc.a", "replay", "bench"):
+            (ipm / f).unlink(missing_ok=True)
+        ipm_opt = f"{args.opt} -DMPC_RTI_NO_PDAS"
+        subprocess.run(["make", "-s", f"OPT={ipm_opt}", "libmpc.a", "replay"], cwd=ipm, check=True)
+        subprocess.run(
+            ["gcc", *ipm_opt.split(), "-std=c99", "-Iinclude", "-Isrc", "bench.c", "libmpc.a", "-lm", "-o", "bench"],
+            cwd=ipm,
+            check=True,
+        )
+        replay_ipm = subprocess.run(["./replay", "test_vectors.csv"], cwd=ipm, capture_output=True, text=True).stdout
+        c_stats, ipm_stats, py_stats = [], [], []
         for _ in range(args.repeats):
-            subprocess.run(["./bench", "test_vectors.csv", "times.txt"], cwd=root, check=True)
-            tc = np.loadtxt(root / "times.txt")[1:]
-            c_stats.append((np.median(tc), np.percentile(tc, 95), tc.size))
+            for folder, stats in ((root, c_stats), (ipm, ipm_stats)):
+                subprocess.run(["./bench", "test_vectors.csv", "times.txt"], cwd=folder, check=True)
+                tc = np.loadtxt(folder / "times.txt")[1:]
+                stats.append((np.median(tc), np.percentile(tc, 95), tc.size))
             ctrl = RTIMPC(problem)
             tp = []
             for r in rows:
@@ -68,8 +85,11 @@ def main() -> None:
     cm, cp = np.median([s[0] for s in c_stats]), np.median([s[1] for s in c_stats])
     pm, pp = np.median([s[0] for s in py_stats]), np.median([s[1] for s in py_stats])
     print(f"quadrotor:rti SQP-RTI, {len(rows) - 1} samples x {args.repeats} interleaved repeats; {FLAGS.format(opt=args.opt)}")
+    im, ip = np.median([s[0] for s in ipm_stats]), np.median([s[1] for s in ipm_stats])
     print(f"  C replay: {replay.strip()}")
-    print(f"  C       median {cm * 1e6:8.1f} us  p95 {cp * 1e6:8.1f} us")
+    print(f"  C (interior point only) replay: {replay_ipm.strip()}")
+    print(f"  C       median {cm * 1e6:8.1f} us  p95 {cp * 1e6:8.1f} us  (active set, interior point fallback)")
+    print(f"  C IPM   median {im * 1e6:8.1f} us  p95 {ip * 1e6:8.1f} us  (-DMPC_RTI_NO_PDAS); IPM / active set {im / cm:.1f}")
     print(f"  Python  median {pm * 1e6:8.1f} us  p95 {pp * 1e6:8.1f} us")
     print(f"  ratio Python/C  median {pm / cm:6.1f}  p95 {pp / cp:6.1f}")
     print(

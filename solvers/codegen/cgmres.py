@@ -425,8 +425,8 @@ static void initialize(mpc_workspace *ws, double t, const double *x, double T) {
 }
 
 /* A v = |v| (F(U + h v / |v|, x + h xdot, t + h) - F1) / h */
-static void matvec(mpc_workspace *ws, const double *v, double *out) {
-    double n = sqrt(dot(v, v, NU_ALL));
+static void matvec(mpc_workspace *ws, const double *v, double *out, int unit) {
+    double n = unit ? 1.0 : sqrt(dot(v, v, NU_ALL)); /* a Krylov vector's norm is taken as 1 */
     if (n == 0.0) { memset(out, 0, NU_ALL * sizeof(double)); return; }
     double s = FD_H / n, q = n / FD_H;
     for (int i = 0; i < NU_ALL; i++) ws->z1[i] = v[i] * s + ws->U[i];
@@ -438,7 +438,7 @@ static void matvec(mpc_workspace *ws, const double *v, double *out) {
 static int gmres(mpc_workspace *ws, const double *b, double *x) {
     double *r = ws->r, *w = ws->w, *V = ws->V, *tmp = ws->tmp;
     double R[KMAX][KMAX], g[KMAX + 1], cs[KMAX], sn[KMAX], h[KMAX], h2[KMAX], col[KMAX + 1];
-    matvec(ws, x, tmp);
+    matvec(ws, x, tmp, 0);
     for (int i = 0; i < NU_ALL; i++) r[i] = b[i] - tmp[i];
     double beta = sqrt(dot(r, r, NU_ALL));
     if (!isfinite(beta)) { for (int i = 0; i < NU_ALL; i++) x[i] = NAN; return 0; }
@@ -448,7 +448,7 @@ static int gmres(mpc_workspace *ws, const double *b, double *x) {
     g[0] = beta;
     int k = 0;
     for (int j = 0; j < KMAX; j++) {
-        matvec(ws, V + j * NU_ALL, w);
+        matvec(ws, V + j * NU_ALL, w, 1);
         double n_before = sqrt(dot(w, w, NU_ALL));
         for (int i = 0; i <= j; i++) h[i] = dot(V + i * NU_ALL, w, NU_ALL);
         for (int e = 0; e < NU_ALL; e++) {

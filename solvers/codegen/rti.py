@@ -1,4 +1,4 @@
-"""The SQP-RTI exporter: CasADi-generated QP data and a hand-written Riccati interior point.
+"""The SQP-RTI exporter: CasADi-generated QP data and hand-written Riccati-based QP solvers.
 
 Templates: plain Python string constants in this module (``_GLUE_C``, ``_EXAMPLE_C``); every
 value that reaches C is a number formatted by :mod:`.common` or a CasADi-generated expression.
@@ -18,11 +18,16 @@ What the bundle mirrors (solvers/nonlinear/rti.py with ``hessian = "gauss_newton
   solution by one interval, x_N through the last interval, evaluate the QP data, the box
   bounds of the step) happens before the state is used; feedback embeds dx_0 = x - x_bar_0,
   solves the QP and takes the full step. The QP (box constraints on inputs and states, the
-  dynamics as equalities, dx_0 fixed) is solved by a primal-dual interior point method
-  (Mehrotra predictor-corrector) whose Newton systems are solved by a Riccati recursion over
-  the horizon (one factorization per iteration, two back-substitutions), to a tolerance far
-  below the replay's (1e-10 on the residuals and the complementarity): the Python QP solver
-  reaches the same unique QP solution to its own tolerance.
+  dynamics as equalities, dx_0 fixed) is solved by a primal-dual active-set method on the
+  input bounds (Hintermueller-Ito-Kunisch; the previous sample's set, shifted, as the start;
+  one Riccati factorization and one back-substitution per iteration, the active inputs fixed
+  by a 1e10 penalty), and, with state bounds or without convergence in 8 iterations, by a
+  primal-dual interior point method (Mehrotra predictor-corrector) whose Newton systems use
+  the same Riccati recursion (one factorization per iteration, two back-substitutions), to a
+  tolerance far below the replay's (1e-10 on the residuals and the complementarity). Both
+  reach the unique QP solution the Python QP solver reaches to its own tolerance. On
+  quadrotor:rti the active-set method takes 1.05 iterations per QP against the interior
+  point's 6, and the C step drops from 630 us to 71 us (benchmarks/RESULTS.md).
 * The first sample (and the first after mpc_reset): full-step SQP iterations from the
   initial guess until the step's inf-norm is below ``initial_tol`` (at most
   ``initial_iterations``): the same KKT point as the Python controller's Ipopt
@@ -51,6 +56,12 @@ from .common import STATUS_CODES, KindExport, c_array, c_comment, c_double
 TOLERANCE = 1e-5
 #: QP (interior point) termination: residuals and complementarity
 QP_TOL = 1e-10
+#: the active-set solver: the penalty that fixes an active input at its bound (so the
+#: solution sits 1e-10 times its multiplier off the bound), the tolerance of the sign and
+#: bound tests, and the iterations before the interior point method takes over
+PDAS_RHO = 1e10
+PDAS_TOL = 1e-9
+PDAS_MAX_IT = 8
 QP_MAX_ITER = 100
 
 
@@ -280,6 +291,7 @@ def generate(problem: Any, rows: list[dict[str, Any]]) -> KindExport:
             f"#define INIT_ITERS {int(opts.initial_iterations)}",
             f"#define INIT_TOL {c_double(opts.initial_tol)}",
             f"#define QP_TOL {c_double(QP_TOL)}",
+            f"#define PDAS_RHO {c_double(PDAS_RHO)}\n#define PDAS_TOL {c_double(PDAS_TOL)}\n#define PDAS_MAX_IT {PDAS_MAX_IT}",
             f"#define QP_MAX_ITER {QP_MAX_ITER}",
             f"#define ST_SOLVED {STATUS_CODES['solved']}",
             f"#define ST_INACCURATE {STATUS_CODES['solved_inaccurate']}",
@@ -340,10 +352,18 @@ dx_0 = x - x_bar_0; one QP; the full step). The first sample iterates full SQP s
 the initial guess until the step is below {opts.initial_tol:g} (at most {opts.initial_iterations}),
 which reaches the KKT point of the Python controller's Ipopt initialization.
 
-The QP (`src/mpc_rti.c`): a primal-dual interior point method (Mehrotra predictor-corrector)
-on the box constraints of inputs and states, whose Newton systems are solved by a Riccati
-recursion over the horizon; terminated at {QP_TOL:g} on the residuals and the complementarity
-(at most {QP_MAX_ITER} iterations). No allocation after `mpc_create` (one calloc).
+The QP (`src/mpc_rti.c`): first a primal-dual active-set method on the input bounds, started
+from the previous sample's active set shifted one stage: each iteration fixes the active
+inputs at their bounds (a penalty of {PDAS_RHO:g} on them in the Riccati factorization),
+solves the equality-constrained LQ problem by one Riccati factorization and one
+back-substitution, and updates the set from the signs of the bound multipliers (the reduced
+gradients) and the bounds of the free inputs (tolerance {PDAS_TOL:g}); it stops when the set
+repeats, in one iteration at most samples. With state bounds, or without a repeat in
+{PDAS_MAX_IT} iterations, a primal-dual interior point method (Mehrotra predictor-corrector)
+on the box constraints of inputs and states solves the QP, its Newton systems by the same
+Riccati recursion, terminated at {QP_TOL:g} on the residuals and the complementarity (at most
+{QP_MAX_ITER} iterations); `-DMPC_RTI_NO_PDAS` builds it alone. No allocation after
+`mpc_create` (one calloc).
 
 `examples/closed_loop.c` simulates the plant (CasADi-generated RK4, {st["substeps"]} steps per
 sample) with the controller from the problem's x0 and writes t, x, u as CSV to stdout.
@@ -409,6 +429,10 @@ struct mpc_workspace {
     double K[NH * NU * NX], L[NH * NU * NU], Sb[NH * NU * NX], kf[NH * NU];
     double PA[NX * NX], PB[NX * NU], pi[NX], tmp[NX];
     int qp_iter;
+    /* the primal-dual active-set solver: -1 at the lower bound, 1 at the upper, 0 free; the
+     * reduced gradients of the inputs (their bound multipliers when fixed) */
+    int act[NB];
+    double ru[NB];
 };
 
 /* index of x_k's and u_k's components in the box arrays */
@@ -615,8 +639,10 @@ static double dual_residual(mpc_workspace *ws, const double *z) {
             const double pm = ws->pi[m], *bm = B + m * NU;
             for (int i = 0; i < NU; i++) ru[i] -= bm[i] * pm;
         }
-        for (int i = 0; i < NU; i++)
+        for (int i = 0; i < NU; i++) {
+            ws->ru[IU(k) + i] = ru[i];
             if (fabs(ru[i]) > res) res = fabs(ru[i]);
+        }
         if (k == 0) break;
         for (int i = 0; i < NX; i++) ws->tmp[i] = -ws->grad[IX(k) + i];
         for (int m = 0; m < NX; m++) {
@@ -760,6 +786,100 @@ static int solve_qp(mpc_workspace *ws) {
     return ok;
 }
 
+/* The same QP by a primal-dual active-set method (Hintermueller, Ito, Kunisch) on the input
+ * bounds, started from the previous sample's active set (shifted one stage): each iteration
+ * fixes the active inputs at their bounds (a diagonal penalty PDAS_RHO on the fixed components
+ * in the Riccati factorization, so |u - bound| ~ |multiplier| / PDAS_RHO), solves the
+ * equality-constrained LQ problem exactly by one factorization and one back-substitution,
+ * takes the bound multipliers as the reduced gradients, and frees a fixed input whose
+ * multiplier has the wrong sign and fixes a free one beyond its bound. It stops when the set
+ * repeats: then the KKT conditions hold (to the penalty's 1e-10 and PDAS_TOL). In steady
+ * operation the set is the previous one and one iteration suffices, against the interior
+ * point method's 6 (one factorization and two back-substitutions each). Returns 0 (and the
+ * interior point method solves the QP) with state bounds, or without a repeat within
+ * PDAS_MAX_IT iterations. */
+#ifndef MPC_RTI_NO_PDAS /* -DMPC_RTI_NO_PDAS: the interior point method alone */
+static int solve_qp_pdas(mpc_workspace *ws) {
+    double z[NB];
+    for (int k = 1; k <= NH; k++)
+        for (int i = 0; i < NX; i++)
+            if (ws->hl[IX(k) + i] || ws->hu[IX(k) + i]) return 0;
+    for (int i = 0; i < NB; i++) {
+        ws->ll[i] = ws->lu[i] = 0.0;
+        ws->sig[i] = 0.0;
+        if (!ws->hl[i] && ws->act[i] < 0) ws->act[i] = 0;
+        if (!ws->hu[i] && ws->act[i] > 0) ws->act[i] = 0;
+    }
+    /* a start on the dynamics: the fixed inputs at their bounds, the free ones at 0 */
+    for (int i = 0; i < NX; i++) z[IX(0) + i] = ws->dX[i];
+    for (int k = 0; k < NH; k++) {
+        const double *st = ws->qp + k * STAGE, *A = st + OFF_A, *B = st + OFF_B, *c = st + OFF_C;
+        for (int i = 0; i < NU; i++) {
+            int b = IU(k) + i;
+            z[b] = ws->act[b] < 0 ? ws->lb[b] : ws->act[b] > 0 ? ws->ub[b] : 0.0;
+        }
+        for (int i = 0; i < NX; i++) {
+            double s = c[i];
+            for (int j = 0; j < NX; j++) s += A[i * NX + j] * z[IX(k) + j];
+            for (int j = 0; j < NU; j++) s += B[i * NU + j] * z[IU(k) + j];
+            z[IX(k + 1) + i] = s;
+        }
+    }
+    for (ws->qp_iter = 1; ws->qp_iter <= PDAS_MAX_IT; ws->qp_iter++) {
+        dual_residual(ws, z); /* ws->grad = H z + q */
+        for (int i = 0; i < NB; i++) {
+            double r = ws->grad[i];
+            ws->sig[i] = 0.0;
+            if (ws->act[i]) {
+                ws->sig[i] = PDAS_RHO;
+                r += PDAS_RHO * (z[i] - (ws->act[i] < 0 ? ws->lb[i] : ws->ub[i]));
+            }
+            ws->rhat[i] = r;
+        }
+        if (!factorize(ws)) return 0;
+        back_substitute(ws);
+        for (int i = 0; i < NB; i++) z[i] += ws->dz[i];
+        dual_residual(ws, z); /* ws->ru: the reduced gradients of the inputs */
+        int changed = 0, finite = 1;
+        for (int k = 0; k < NH; k++)
+            for (int i = 0; i < NU; i++) {
+                int b = IU(k) + i;
+                double g = ws->ru[b];
+                if (!isfinite(z[b]) || !isfinite(g)) finite = 0;
+                if (ws->act[b] < 0) {
+                    if (g < -PDAS_TOL) { ws->act[b] = 0; changed = 1; }
+                } else if (ws->act[b] > 0) {
+                    if (g > PDAS_TOL) { ws->act[b] = 0; changed = 1; }
+                } else if (ws->hl[b] && z[b] < ws->lb[b] - PDAS_TOL) {
+                    ws->act[b] = -1; changed = 1;
+                } else if (ws->hu[b] && z[b] > ws->ub[b] + PDAS_TOL) {
+                    ws->act[b] = 1; changed = 1;
+                }
+            }
+        if (!finite) break;
+        if (!changed) {
+            for (int k = 0; k <= NH; k++)
+                for (int i = 0; i < NX; i++) ws->dX[k * NX + i] = z[IX(k) + i];
+            for (int k = 0; k < NH; k++)
+                for (int i = 0; i < NU; i++) ws->dU[k * NU + i] = z[IU(k) + i];
+            return 1;
+        }
+    }
+    for (int i = 0; i < NB; i++) ws->act[i] = 0;
+    return 0;
+}
+
+/* the active set of the interior point method's solution, for the next sample's start */
+static void act_from_solution(mpc_workspace *ws) {
+    for (int k = 0; k < NH; k++)
+        for (int i = 0; i < NU; i++) {
+            int b = IU(k) + i;
+            double d = ws->dU[k * NU + i];
+            ws->act[b] = (ws->hl[b] && d - ws->lb[b] < 1e-8) ? -1 : (ws->hu[b] && ws->ub[b] - d < 1e-8) ? 1 : 0;
+        }
+}
+#endif
+
 /* one SQP iteration at (Xb, Ub): preparation, then feedback with the state x; the new
  * iterate in X/U and the step's inf-norm in *step; returns 1 when the QP was solved */
 static int iterate(mpc_workspace *ws, double t, const double *x, const double *ref, double *step) {
@@ -783,7 +903,14 @@ static int iterate(mpc_workspace *ws, double t, const double *x, const double *r
         }
     /* feedback */
     for (int i = 0; i < NX; i++) ws->dX[i] = x[i] - ws->Xb[i];
+#ifndef MPC_RTI_NO_PDAS
+    if (!solve_qp_pdas(ws)) {
+        if (!solve_qp(ws)) return 0;
+        act_from_solution(ws);
+    }
+#else
     if (!solve_qp(ws)) return 0;
+#endif
     double s = 0.0;
     for (int i = 0; i < (NH + 1) * NX; i++) {
         if (!isfinite(ws->dX[i])) return 0;
@@ -808,6 +935,7 @@ mpc_workspace *mpc_create(void) {
 
 void mpc_reset(mpc_workspace *ws) {
     ws->has_w = 0;
+    memset(ws->act, 0, sizeof(ws->act));
     memcpy(ws->uprev, U_PREV0, sizeof(ws->uprev));
 }
 
@@ -841,6 +969,7 @@ int mpc_step(mpc_workspace *ws, double t, const double *meas, const double *ref,
         memcpy(ws->Xb + NH * NX, ws->X + NH * NX, sizeof(double) * NX);
         memcpy(ws->Ub, ws->U + NU, sizeof(double) * (NH - 1) * NU);
         memcpy(ws->Ub + (NH - 1) * NU, ws->U + (NH - 1) * NU, sizeof(double) * NU);
+        memmove(ws->act + IU(0), ws->act + IU(1), sizeof(int) * (NH - 1) * NU);
         {
             double xl[NX];
             ws->arg[0] = ws->Xb + (NH - 1) * NX;

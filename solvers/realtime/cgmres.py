@@ -189,7 +189,7 @@ def _lu_solve(J: np.ndarray, rhs: np.ndarray) -> np.ndarray:
 
 
 def _gmres(
-    matvec: Callable[[np.ndarray], np.ndarray],
+    matvec: Callable[[np.ndarray, bool], np.ndarray],
     b: np.ndarray,
     x0: np.ndarray,
     kmax: int,
@@ -201,7 +201,7 @@ def _gmres(
     is sequential (:func:`_dot`, :func:`_combine`) and the rotation's radius is
     sqrt(a^2 + b^2), so the exported C repeats the arithmetic exactly."""
     n = b.size
-    r = b - matvec(x0)
+    r = b - matvec(x0, False)
     beta = _norm(r)
     if not math.isfinite(beta):
         return np.full_like(x0, np.nan), float("nan"), 0
@@ -215,9 +215,11 @@ def _gmres(
     sn: list[float] = []
     k = 0
     for j in range(kmax):
-        w = matvec(V[j])
-        n_before = _norm(w)
-        h = _dots(V[: j + 1], w)
+        w = matvec(V[j], True)  # a Krylov vector: its norm is taken as 1 (in the C too)
+        V[j + 1] = w  # one sequential pass gives V[:j+1] w and w'w
+        hw = _dots(V[: j + 2], w)
+        n_before = math.sqrt(float(hw[j + 1]))
+        h = hw[: j + 1]
         w = w - _combine(h, V, n)
         hn = _norm(w)
         if hn < 0.7 * n_before:
@@ -701,8 +703,8 @@ class CGMRES(NonlinearMPCBase):
             z1U = z1[:nU]
             res1 = B1.res[0]
 
-            def matvec(v: np.ndarray) -> np.ndarray:
-                n = _norm(v)
+            def matvec(v: np.ndarray, unit: bool = False) -> np.ndarray:
+                n = 1.0 if unit else _norm(v)
                 if n == 0.0:
                     return np.zeros(nU)
                 np.multiply(v, h / n, out=z1U)
@@ -722,7 +724,7 @@ class CGMRES(NonlinearMPCBase):
             bG_arg[:] = 0.0
             pres = BP.res[0]
 
-            def matvec(v: np.ndarray) -> np.ndarray:
+            def matvec(v: np.ndarray, unit: bool = False) -> np.ndarray:
                 dU_arg[:] = v
                 BP()
                 return pres.copy()
