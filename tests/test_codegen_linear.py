@@ -134,3 +134,21 @@ def test_hostile_names_neither_break_the_build_nor_escape(tmp_path: Path) -> Non
             rest = text.replace(c_comment(evil), "")  # the name only as a comment's text
             assert "main(void) { return 1; }" not in rest and "../../../tmp" not in rest, path
     assert _make_check(folder) <= 1e-6
+
+
+def test_timing_program_and_readme_step_time(tmp_path: Path) -> None:
+    """`make time` builds tests/timing.c and prints mpc_step's median and p95; the README
+    states the recorded Python run's step time (from the trajectory) next to it."""
+    problem = load_problem("double_integrator")
+    traj = closed_loop(problem)
+    folder = _extract(export(problem, traj), tmp_path)
+    out = subprocess.run(["make", "-s", "timing"], cwd=folder, capture_output=True, text=True, timeout=240)
+    assert out.returncode == 0, out.stderr[-3000:]
+    run = subprocess.run(["./timing", "test_vectors.csv", "3"], cwd=folder, capture_output=True, text=True, timeout=60)
+    assert run.returncode == 0, run.stderr
+    m = re.match(r"(\d+) steps x 3 passes: mpc_step median ([0-9.]+) us, p95 ([0-9.]+) us, max ([0-9.]+) us", run.stdout)
+    assert m, run.stdout
+    assert int(m.group(1)) == len(traj.t) - 1 and 0 < float(m.group(2)) <= float(m.group(3)) <= float(m.group(4))
+    text = (folder / "README.md").read_text()
+    py = 1e6 * float(np.median(np.asarray(traj.solve_time_s)[1:]))
+    assert "## Step time" in text and f"took {py:.1f} us per step in the median" in text

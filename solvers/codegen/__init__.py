@@ -21,7 +21,18 @@ from typing import Any
 import numpy as np
 
 from ..errors import ProblemError
-from .common import REPLAY_C, KindExport, api_header, cmakelists, makefile, readme, sanitize, test_vectors_csv, to_zip
+from .common import (
+    REPLAY_C,
+    TIMING_C,
+    KindExport,
+    api_header,
+    cmakelists,
+    makefile,
+    readme,
+    sanitize,
+    test_vectors_csv,
+    to_zip,
+)
 
 #: (kind, solver) -> the exporter module's name
 EXPORTERS = {("linear", "osqp"): "linear", ("nonlinear", "sqp_rti"): "rti", ("nonlinear", "cgmres"): "cgmres"}
@@ -107,10 +118,11 @@ def export(problem: Any, trajectory: Any = None) -> Bundle:
     files: dict[str, str | bytes] = dict(kind.files)
     files["include/mpc.h"] = api_header(kind.dims, kind.ts, problem.name)
     files["tests/replay.c"] = REPLAY_C
+    files["tests/timing.c"] = TIMING_C
     files["test_vectors.csv"] = test_vectors_csv(rows, kind.dims)
     files["Makefile"] = makefile(kind)
     files["CMakeLists.txt"] = cmakelists(kind)
-    files["README.md"] = readme(problem.name, folder, kind, problem_json, len(rows))
+    files["README.md"] = readme(problem.name, folder, kind, problem_json, len(rows), getattr(traj, "solve_time_s", None))
     return Bundle(folder=folder, files=files, kind=kind)
 
 

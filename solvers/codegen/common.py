@@ -200,6 +200,75 @@ int main(int argc, char **argv) {
 """
 
 
+TIMING_C = r"""/* MPC Studio: the per-step time of mpc_step on test_vectors.csv.
+ * Usage: ./timing [test_vectors.csv] [passes]; each pass starts with mpc_reset and times every
+ * step but the first (the initialization) with clock_gettime(CLOCK_MONOTONIC); prints the
+ * median, the 95th percentile and the largest time over all passes. */
+#define _POSIX_C_SOURCE 199309L
+#include <stdio.h>
+#include <stdlib.h>
+#include <time.h>
+
+#include "mpc.h"
+
+#define NCOL (1 + MPC_NMEAS + MPC_NREF + MPC_NMD + MPC_NU)
+
+static int cmp(const void *a, const void *b) {
+    double x = *(const double *)a, y = *(const double *)b;
+    return (x > y) - (x < y);
+}
+
+int main(int argc, char **argv) {
+    const char *path = argc > 1 ? argv[1] : "test_vectors.csv";
+    int passes = argc > 2 ? atoi(argv[2]) : 20;
+    if (passes < 1) passes = 1;
+    FILE *f = fopen(path, "r");
+    if (!f) { fprintf(stderr, "cannot open %s\n", path); return 2; }
+    int ch;
+    while ((ch = fgetc(f)) != '\n' && ch != EOF) {}
+    long cap = 1024, n = 0;
+    double *rows = malloc(sizeof(double) * NCOL * cap);
+    for (;;) {
+        if (n == cap) { cap *= 2; rows = realloc(rows, sizeof(double) * NCOL * cap); }
+        if (!rows) { fclose(f); return 2; }
+        int i = 0;
+        for (; i < NCOL; i++) {
+            if (fscanf(f, " %lf", &rows[n * NCOL + i]) != 1) break;
+            if (i < NCOL - 1 && fgetc(f) != ',') break;
+        }
+        if (i == 0) break;
+        if (i < NCOL) { fprintf(stderr, "malformed row %ld in %s\n", n + 1, path); fclose(f); return 2; }
+        n++;
+    }
+    fclose(f);
+    if (n < 2) { fprintf(stderr, "%s: fewer than 2 steps\n", path); return 2; }
+    double *times = malloc(sizeof(double) * (size_t)(n - 1) * (size_t)passes);
+    mpc_workspace *ws = mpc_create();
+    if (!ws || !times) return 2;
+    double u[MPC_NU > 0 ? MPC_NU : 1];
+    long m = 0;
+    for (int p = 0; p < passes; p++) {
+        mpc_reset(ws);
+        for (long k = 0; k < n; k++) {
+            const double *row = rows + k * NCOL, *meas = row + 1, *ref = meas + MPC_NMEAS, *md = ref + MPC_NREF;
+            struct timespec a, b;
+            clock_gettime(CLOCK_MONOTONIC, &a);
+            mpc_step(ws, row[0], meas, ref, md, u);
+            clock_gettime(CLOCK_MONOTONIC, &b);
+            if (k > 0) times[m++] = (double)(b.tv_sec - a.tv_sec) * 1e6 + (double)(b.tv_nsec - a.tv_nsec) * 1e-3;
+        }
+    }
+    qsort(times, (size_t)m, sizeof(double), cmp);
+    printf("%ld steps x %d passes: mpc_step median %.2f us, p95 %.2f us, max %.2f us\n", n - 1, passes,
+           times[m / 2], times[(long)(0.95 * (double)(m - 1))], times[m - 1]);
+    mpc_destroy(ws);
+    free(times);
+    free(rows);
+    return 0;
+}
+"""
+
+
 def makefile(kind: KindExport) -> str:
     incs = " ".join(f"-I{d}" for d in ["include", *kind.include_dirs])
     own = " ".join(kind.own_sources)
@@ -237,10 +306,17 @@ closed_loop: {ex} libmpc.a
 check: replay
 \t./replay test_vectors.csv
 
-clean:
-\trm -f $(OBJ) libmpc.a replay closed_loop
+# the per-step time of mpc_step on this machine (POSIX clock_gettime; not part of `all`)
+timing: tests/timing.c libmpc.a
+\t$(CC) $(CFLAGS_COMMON) $(STRICT) tests/timing.c libmpc.a $(LDLIBS) -o $@
 
-.PHONY: all check clean
+time: timing
+\t./timing test_vectors.csv 20
+
+clean:
+\trm -f $(OBJ) libmpc.a replay closed_loop timing
+
+.PHONY: all check clean time
 """
 
 
@@ -266,12 +342,27 @@ target_compile_options(replay PRIVATE -Wall -Wextra -Werror)
 add_executable(closed_loop {" ".join(kind.example_sources)})
 target_link_libraries(closed_loop mpc)
 target_compile_options(closed_loop PRIVATE -Wall -Wextra -Werror)
+add_executable(timing EXCLUDE_FROM_ALL tests/timing.c)
+target_link_libraries(timing mpc)
+target_compile_options(timing PRIVATE -Wall -Wextra -Werror)
 enable_testing()
 add_test(NAME replay COMMAND replay ${{CMAKE_CURRENT_SOURCE_DIR}}/test_vectors.csv)
 """
 
 
-def readme(problem_name: str, folder: str, kind: KindExport, problem_json: str, steps: int) -> str:
+def _python_time(solve_times: Any) -> str:
+    t = np.asarray([] if solve_times is None else solve_times, float)[1:]
+    t = t[np.isfinite(t)]
+    if t.size == 0:
+        return "The recorded run holds no step times."
+    return (
+        f"The recorded run's Python controller took {1e6 * float(np.median(t)):.1f} us per step in the median "
+        f"and {1e6 * float(np.percentile(t, 95)):.1f} us at the 95th percentile ({t.size} steps after the "
+        "first; Controller.step's own clock, on the machine that made the run)."
+    )
+
+
+def readme(problem_name: str, folder: str, kind: KindExport, problem_json: str, steps: int, solve_times: Any = None) -> str:
     d = kind.dims
     return f"""# MPC Studio controller bundle: {problem_name}
 
@@ -307,6 +398,14 @@ disturbances; MPC_TS = {kind.ts!r} s. Status codes as in Python: {", ".join(f"{i
 measured disturbances the recorded run's controller received and the inputs it applied.
 `tests/replay.c` feeds them to `mpc_step` and fails if an input differs by more than
 {kind.tolerance:g} (absolute).
+
+## Step time
+
+    make time       # ./timing test_vectors.csv 20: mpc_step's median, p95 and largest time
+
+{_python_time(solve_times)} The exported C on the machine of MPC Studio's
+benchmarks/RESULTS.md (sections "C code bundles"): dc_servo 6.6 us, quadrotor:rti 70 us,
+semi_active_damper 16 us per step (gcc -O2, median); measure yours with `make time`.
 
 {kind.readme}
 
