@@ -9,7 +9,9 @@ Controller.step. Repeats are interleaved (C, Python, C, ...); per repeat the med
 per step, then the median over repeats; ratios Python / C.
 
 Rows are ``ROWS``: (kind, problem reference, optionally ``|sparse`` or ``|condensed`` for
-``controller.solver_options.qp_form``); another kind adds its rows there.
+``controller.solver_options.qp_form`` and ``@T`` for ``simulation.duration = T``): the linear,
+SQP-RTI and C/GMRES bundles in one run (benchmarks/codegen_rti.py and codegen_cgmres.py time
+the nonlinear ones in more detail). Every step is timed, the first (initialization) included.
 
     .venv/bin/python benchmarks/codegen_step.py [--repeats 5] [--passes 20] [--only dc_servo]
 """
@@ -30,6 +32,8 @@ ROWS: list[tuple[str, str]] = [
     ("linear", "dc_servo"),  # its own QP form: condensed (3 variables)
     ("linear", "dc_servo|sparse"),  # the same problem's sparse QP (43 variables), as before
     ("linear", "double_integrator"),
+    ("rti", "quadrotor:rti"),  # SQP-RTI: the active-set QP solver, interior point fallback
+    ("cgmres", "semi_active_damper@1"),  # C/GMRES; "@1": simulation.duration = 1 s (1000 steps)
 ]
 
 FLAGS = "gcc -O2 -std=c99 (our glue also -Wall -Wextra -Werror; generated solver code -O2 only), no -march"
@@ -114,13 +118,18 @@ def bench_row(kind: str, ref: str, repeats: int, passes: int) -> dict[str, Any]:
     from solvers import load_problem
     from solvers.codegen import controller_inputs
     from solvers.simulate import closed_loop
+    from solvers.spec import apply_overrides
 
-    name, _, form = ref.partition("|")  # "problem|form": that controller.solver_options.qp_form
+    ref_dur, _, duration = ref.partition("@")  # "problem@T": simulation.duration = T
+    name, _, form = ref_dur.partition("|")  # "problem|form": that controller.solver_options.qp_form
     problem = load_problem(name)
+    overrides: dict[str, Any] = {}
     if form:
-        from solvers.spec import apply_overrides
-
-        problem = apply_overrides(problem, {"controller.solver_options.qp_form": form})
+        overrides["controller.solver_options.qp_form"] = form
+    if duration:
+        overrides["simulation.duration"] = float(duration)
+    if overrides:
+        problem = apply_overrides(problem, overrides)
     traj = closed_loop(problem)
     rows = controller_inputs(problem, traj)
     c_stats, py_stats = [], []
