@@ -5,7 +5,7 @@ PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 EXTRAS ?= test,bench
 
-.PHONY: serve test bench lint venv clean browser
+.PHONY: serve test bench lint venv clean browser postgres
 
 $(STAMP): pyproject.toml constraints.txt
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -23,7 +23,12 @@ serve: $(STAMP)
 browser:
 	@command -v chromium >/dev/null 2>&1 || (apt-get update -qq && apt-get install -y -qq chromium >/dev/null)
 
-test: $(STAMP) browser
+# Debian's PostgreSQL server binaries for the store tests (tests/pg.py starts a throwaway
+# cluster in a temp directory on a free loopback port; no service is enabled or started).
+postgres:
+	@ls /usr/lib/postgresql/*/bin/pg_ctl >/dev/null 2>&1 || (apt-get update -qq && apt-get install -y -qq postgresql >/dev/null)
+
+test: $(STAMP) browser postgres
 	$(VENV)/bin/ruff check solvers server problems tests benchmarks
 	$(VENV)/bin/mypy solvers server
 	$(PY) -m pytest --durations=15 $(PYTEST_ARGS)

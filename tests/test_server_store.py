@@ -1,10 +1,10 @@
-"""The store on its own: the sample-chunk codec and the SQLAlchemy repository (SQLite files)."""
+"""The store on its own: the sample-chunk codec and the SQLAlchemy repository, on SQLite files
+and on a throwaway PostgreSQL cluster (tests/pg.py) with the same code and migrations."""
 
 from __future__ import annotations
 
 import json
 import math
-from pathlib import Path
 from typing import Any
 
 import pytest
@@ -122,8 +122,9 @@ def test_codec_round_trip_property(chunk: list[dict[str, Any]]) -> None:
 
 # ---------------------------------------------------------------- repository
 @pytest.fixture
-def store(tmp_path: Path):
-    s = Store(f"sqlite:///{tmp_path / 'store.db'}")
+def store(store_url: str):
+    """The repository on SQLite and on PostgreSQL (conftest.store_url): the same code and migrations."""
+    s = Store(store_url)
     yield s
     s.close()
 
@@ -217,8 +218,8 @@ def test_batches_and_change_log(store: Store) -> None:
     assert store.get_run(ids[1])["changes"][0]["result"] == {"x": None}  # type: ignore[index]
 
 
-def test_reopening_keeps_everything(tmp_path: Path) -> None:
-    url = f"sqlite:///{tmp_path / 'store.db'}"
+def test_reopening_keeps_everything(store_url: str) -> None:
+    url = store_url
     s1 = Store(url)
     run = new_run(s1)
     s1.append_samples(run, [sample(0), sample(1)])
