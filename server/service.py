@@ -33,6 +33,10 @@ class RunService:
         self.settings = settings
         self.store = store
         self.hub = hub
+        if executor is None and settings.executor == "ray":
+            from .jobs.ray_backend import RayExecutor
+
+            executor = RayExecutor(settings.ray_address, self.on_event, job_timeout_s=settings.job_timeout_s)
         self.executor: Executor = executor or LocalExecutor(
             settings.workers, self.on_event, job_timeout_s=settings.job_timeout_s
         )

@@ -1,0 +1,419 @@
+"""The Ray executor: runs and batch members as Ray tasks on an existing cluster.
+
+``MPC_STUDIO_EXECUTOR=ray`` with ``MPC_STUDIO_RAY_ADDRESS`` = the cluster's GCS address
+(``host:port``, as ``ray.init(address=...)`` takes it) or ``auto``. Jobs run on a pool of
+``_Runner`` actors, one per CPU of the cluster: warm worker processes that import the numerics
+once (a fresh Ray worker spends seconds importing CasADi and the solvers, and Ray ends workers
+that stay idle for 10 s), as the local executor keeps warm processes. Each job is one actor
+task (``_Runner.run``) running the local worker's own job code (server.jobs.worker._run_job)
+with a connection object whose ``send`` puts the worker's messages into an ``_Outbox`` actor
+and whose ``poll``/``recv`` read live updates from a ``_Mailbox`` actor (checked at most every
+``POLL_S``, not at every controller step). The worker stores nothing itself here (no
+``store_url``: a remote node may not see the API's database file); the service stores what
+it receives, exactly as for unstored local messages.
+
+One supervisor thread in the API process makes every Ray call (``ray.init``, task
+submission, ``ray.wait``, the outbox reads, ``ray.cancel``); the API threads only put
+commands on a queue and read a status dict, so the API never blocks on Ray. Jobs submitted
+before the connection is up wait in that queue.
+
+Faults: cancel and the job timeout kill the job's actor (``ray.kill``) and start a replacement;
+the job ends ``cancelled`` / ``timeout``. A job whose actor dies (its process killed, out of
+memory, its node lost) is retried once on a replacement actor; the retry sends its samples
+again from k = 0, and the supervisor forwards only samples beyond the largest k it has
+forwarded (the store drops repeated k as well). A second loss ends the job ``failed`` with
+Ray's reason. If the cluster itself cannot be reached, every job fails saying so.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass
+from typing import Any
+
+from .local import EventSink
+
+log = logging.getLogger("mpc_studio.jobs.ray")
+
+#: how often a task looks for live updates in its mailbox (seconds)
+POLL_S = 0.1
+#: the supervisor's wait between outbox reads when nothing happened (seconds)
+IDLE_S = 0.02
+#: how long a job may wait for its actor to come up before the job timeout starts counting
+STARTUP_S = 120.0
+
+
+class _RayConn:
+    """The worker's pipe, inside a Ray task: messages to the outbox, updates from the mailbox."""
+
+    def __init__(self, job_id: str, outbox: Any, mailbox: Any) -> None:
+        self.job_id, self.outbox, self.mailbox = job_id, outbox, mailbox
+        self._inbox: deque[Any] = deque()
+        self._next_check = 0.0
+
+    def send(self, msg: Any) -> None:
+        ref = self.outbox.put.remote(msg)  # calls from one caller run in order on the actor
+        if msg[0] == "end":  # so every message is in the outbox when the task is done
+            import ray
+
+            ray.get(ref)
+
+    def poll(self) -> bool:
+        if not self._inbox and time.monotonic() >= self._next_check:
+            import ray
+
+            self._next_check = time.monotonic() + POLL_S
+            self._inbox.extend(("update", o) for o in ray.get(self.mailbox.take.remote(self.job_id)))
+        return bool(self._inbox)
+
+    def recv(self) -> Any:
+        return self._inbox.popleft()
+
+
+class _Runner:
+    """Actor: a warm worker process; ``run`` is one job (the local worker's job code)."""
+
+    def __init__(self) -> None:
+        import server.store  # noqa: F401  (the slow imports, once per process)
+        import solvers  # noqa: F401
+
+        from .worker import _versions
+
+        _versions()
+
+    def pid(self) -> int:
+        import os
+
+        return os.getpid()
+
+    def run(self, job: dict[str, Any], outbox: Any, mailbox: Any) -> int:
+        import os
+
+        from .worker import _run_job
+
+        _run_job(_RayConn(job["id"], outbox, mailbox), job)  # type: ignore[arg-type]
+        return os.getpid()
+
+
+class _Outbox:
+    """Actor: the messages of every task, in arrival order, taken in batches by the supervisor."""
+
+    def __init__(self) -> None:
+        self.msgs: list[Any] = []
+
+    def put(self, msg: Any) -> None:
+        self.msgs.append(msg)
+
+    def take(self) -> list[Any]:
+        out, self.msgs = self.msgs, []
+        return out
+
+
+class _Mailbox:
+    """Actor: live updates per job, taken by the job's task."""
+
+    def __init__(self) -> None:
+        self.boxes: dict[str, list[Any]] = {}
+
+    def put(self, job_id: str, overrides: dict[str, Any]) -> None:
+        self.boxes.setdefault(job_id, []).append(overrides)
+
+    def take(self, job_id: str) -> list[Any]:
+        return self.boxes.pop(job_id, [])
+
+
+@dataclass
+class _Slot:
+    actor: Any
+    job: dict[str, Any] | None = None
+    ref: Any = None  # the ObjectRef of the running job's actor task
+    started: float = 0.0  # when it was assigned (monotonic)
+    running_since: float | None = None  # when its "started" message came (monotonic)
+    ending: str | None = None  # cancelled | timeout: set when we kill the actor
+
+
+class RayExecutor:
+    """Executor protocol on a Ray cluster: submit, cancel, status, update, stop."""
+
+    KEEP_FINISHED = 10_000
+    #: attempts per job: the first and one retry after a lost actor
+    ATTEMPTS = 2
+
+    def __init__(
+        self, address: str, on_event: EventSink, *, job_timeout_s: float = 600.0, pool_size: int | None = None
+    ) -> None:
+        self.address = address
+        self.on_event = on_event
+        self.job_timeout_s = job_timeout_s
+        self.pool_size = pool_size
+        self._cmds: queue.Queue[tuple[str, Any]] = queue.Queue()
+        self._lock = threading.Lock()
+        self._status: dict[str, str] = {}
+        self._finished: deque[str] = deque()
+        self._stopping = threading.Event()
+        self._thread = threading.Thread(target=self._loop, name="mpc-studio-ray-supervisor", daemon=True)
+        # supervisor-only state
+        self._pending: deque[dict[str, Any]] = deque()
+        self._slots: list[_Slot] = []
+        self._attempts: dict[str, int] = {}
+        self._max_k: dict[str, int] = {}
+        self.connected = threading.Event()
+        self.error: str | None = None
+
+    # ------------------------------------------------------------------ API side
+    def start(self) -> None:
+        self._thread.start()
+
+    def submit(self, job: dict[str, Any]) -> None:
+        with self._lock:
+            self._status[job["id"]] = "queued"
+        self._cmds.put(("submit", job))
+
+    def cancel(self, job_id: str) -> bool:
+        with self._lock:
+            known = self._status.get(job_id) in ("queued", "running")
+        if known:
+            self._cmds.put(("cancel", job_id))
+        return known
+
+    def update(self, job_id: str, overrides: dict[str, Any]) -> bool:
+        with self._lock:
+            running = self._status.get(job_id) in ("queued", "running")
+        if running:
+            self._cmds.put(("update", (job_id, overrides)))
+        return running
+
+    def status(self, job_id: str) -> str | None:
+        with self._lock:
+            return self._status.get(job_id)
+
+    def worker_pids(self) -> dict[str, int]:
+        return {}
+
+    def stop(self, timeout: float = 5.0) -> list[str]:
+        """Kill every actor; returns the ids of jobs that were queued or running."""
+        self._stopping.set()
+        self._cmds.put(("stop", None))
+        self._thread.join(timeout)
+        with self._lock:
+            return [j for j, s in self._status.items() if s in ("queued", "running")]
+
+    # ------------------------------------------------------------------ supervisor
+    def _emit(self, job_id: str, kind: str, payload: dict[str, Any]) -> None:
+        try:
+            self.on_event(job_id, kind, payload)
+        except Exception:
+            log.exception("event sink failed for %s %s", job_id, kind)
+
+    def _finish(self, job_id: str, payload: dict[str, Any]) -> None:
+        self._attempts.pop(job_id, None)
+        self._max_k.pop(job_id, None)
+        with self._lock:
+            if self._status.get(job_id) not in ("queued", "running"):
+                return  # already ended
+            self._status[job_id] = payload["status"]
+            self._finished.append(job_id)
+            while len(self._finished) > self.KEEP_FINISHED:
+                self._status.pop(self._finished.popleft(), None)
+        self._emit(job_id, "end", payload)
+
+    def _new_actor(self) -> Any:
+        return self._runner.options(num_cpus=1, max_restarts=0, max_task_retries=0).remote()
+
+    def _connect(self) -> None:
+        import ray
+
+        ray.init(address=self.address or "auto", ignore_reinit_error=True, log_to_driver=False, namespace="mpc-studio")
+        self._ray = ray
+        self._outbox: Any = ray.remote(num_cpus=0)(_Outbox).remote()
+        self._mailbox: Any = ray.remote(num_cpus=0)(_Mailbox).remote()
+        self._runner = ray.remote(_Runner)
+        n = self.pool_size or max(1, int(ray.cluster_resources().get("CPU", 1)))
+        self._slots = [_Slot(actor=self._new_actor()) for _ in range(n)]
+
+    def _loop(self) -> None:
+        try:
+            self._connect()
+        except Exception as err:  # the cluster is not there: every job fails, saying so
+            self.error = f"cannot connect to the Ray cluster at {self.address!r}: {type(err).__name__}: {err}"
+            log.error("%s", self.error)
+            self.connected.set()
+            while not self._stopping.is_set():
+                try:
+                    kind, arg = self._cmds.get(timeout=0.5)
+                except queue.Empty:
+                    continue
+                if kind == "submit":
+                    self._finish(arg["id"], {"status": "failed", "error": self.error})
+                elif kind == "cancel":
+                    self._finish(arg, {"status": "cancelled", "error": "cancelled while queued"})
+            return
+        self.connected.set()
+        self._take = self._outbox.take.remote()
+        while True:
+            busy = self._handle_commands()
+            if self._stopping.is_set():
+                break
+            self._assign()
+            self._drain(IDLE_S if not busy else 0.0)
+            self._check_slots()
+        for s in self._slots:
+            try:
+                self._ray.kill(s.actor)
+            except Exception:
+                pass
+
+    def _drain(self, timeout: float | None) -> None:
+        """Process the outstanding outbox read if it is back within ``timeout`` (None: wait for
+        it), and issue the next one: one read in flight at a time keeps the messages in order."""
+        if timeout is not None:
+            ready, _ = self._ray.wait([self._take], timeout=timeout)
+            if not ready:
+                return
+        msgs = self._ray.get(self._take)
+        self._take = self._outbox.take.remote()
+        for msg in msgs:
+            self._on_message(msg)
+
+    def _slot_of(self, job_id: str) -> _Slot | None:
+        for s in self._slots:
+            if s.job is not None and s.job["id"] == job_id:
+                return s
+        return None
+
+    def _handle_commands(self) -> bool:
+        busy = False
+        while True:
+            try:
+                kind, arg = self._cmds.get_nowait()
+            except queue.Empty:
+                return busy
+            busy = True
+            if kind == "submit":
+                job = dict(arg)
+                job.pop("store_url", None)  # a remote node may not see the API's database
+                self._max_k[job["id"]] = -1
+                self._pending.append(job)
+            elif kind == "cancel":
+                slot = self._slot_of(arg)
+                if slot is None:
+                    for job in list(self._pending):
+                        if job["id"] == arg:
+                            self._pending.remove(job)
+                    self._finish(arg, {"status": "cancelled", "error": "cancelled while queued"})
+                elif slot.ending is None:
+                    slot.ending = "cancelled"
+                    self._ray.kill(slot.actor)
+            elif kind == "update":
+                job_id, overrides = arg
+                if self._slot_of(job_id) is not None:
+                    self._mailbox.put.remote(job_id, overrides)
+                else:
+                    for job in self._pending:
+                        if job["id"] == job_id:  # applied from its first step
+                            job.setdefault("updates", []).append(overrides)
+            elif kind == "stop":
+                self._stopping.set()
+
+    def _assign(self) -> None:
+        for s in self._slots:
+            if not self._pending:
+                return
+            if s.job is None:
+                job = self._pending.popleft()
+                self._attempts[job["id"]] = self._attempts.get(job["id"], 0) + 1
+                for o in job.pop("updates", []):
+                    self._mailbox.put.remote(job["id"], o)
+                s.job, s.started, s.running_since, s.ending = job, time.monotonic(), None, None
+                s.ref = s.actor.run.remote(job, self._outbox, self._mailbox)
+
+    def _on_message(self, msg: tuple[Any, ...]) -> None:
+        kind, job_id = msg[0], msg[1]
+        slot = self._slot_of(job_id)
+        if slot is None or slot.ending is not None:
+            return  # a late message of a job that has ended or is being cancelled
+        if kind == "started":
+            slot.running_since = time.monotonic()
+            with self._lock:
+                self._status[job_id] = "running"
+            self._emit(job_id, "started", msg[2])
+        elif kind == "samples":
+            # a retried job sends its samples again from k = 0: forward only the new ones
+            last = self._max_k.get(job_id, -1)
+            fresh = [(x, c) for x, c in zip(msg[2], msg[3], strict=False) if int(x.get("k", 0)) > last]
+            if fresh:
+                self._max_k[job_id] = int(fresh[-1][0].get("k", last))
+                self._emit(
+                    job_id,
+                    "samples",
+                    {"samples": [x for x, _ in fresh], "created_at": [c for _, c in fresh], "stored": False},
+                )
+        elif kind in ("change", "update_error"):
+            self._emit(job_id, kind, msg[2])
+        elif kind == "end":
+            slot.job, slot.ref = None, None  # the actor is free (its task returns next)
+            self._finish(job_id, {**msg[2], "stored": False})
+
+    def _check_slots(self) -> None:
+        now = time.monotonic()
+        for s in self._slots:
+            # the timeout counts from the job's start; a fresh actor's imports come first
+            # (seconds), allowed for up to STARTUP_S
+            if s.job is None or s.ending is not None:
+                continue
+            late = (
+                (now - s.running_since > self.job_timeout_s)
+                if s.running_since is not None
+                else (now - s.started > self.job_timeout_s + STARTUP_S)
+            )
+            if late:
+                s.ending = "timeout"
+                self._ray.kill(s.actor)
+        refs = [s.ref for s in self._slots if s.ref is not None]
+        if not refs:
+            return
+        done, _ = self._ray.wait(refs, num_returns=len(refs), timeout=0)
+        if not done:
+            return
+        # a finished task's messages are all in the outbox (its end is sent synchronously):
+        # read what the outstanding read got and what came after it, before deciding
+        self._drain(None)
+        self._drain(None)
+        done_set = set(done)
+        for i, s in enumerate(self._slots):
+            if s.ref is None or s.ref not in done_set or s.job is None:
+                continue
+            job = s.job
+            try:
+                self._ray.get(s.ref)
+                reason = "the Ray task ended without reporting an end"
+                lost = False
+            except Exception as err:
+                reason = f"{type(err).__name__}: {str(err).splitlines()[0] if str(err) else ''}"
+                lost = True
+            ending = s.ending
+            # the actor is dead (killed by us, or lost) or misbehaved: replace it
+            self._slots[i] = _Slot(actor=self._new_actor())
+            if lost:
+                try:
+                    self._ray.kill(s.actor)
+                except Exception:
+                    pass
+            if ending == "cancelled":
+                self._finish(job["id"], {"status": "cancelled", "error": "cancelled by request"})
+            elif ending == "timeout":
+                self._finish(
+                    job["id"], {"status": "timeout", "error": f"exceeded the job timeout of {self.job_timeout_s:g} s"}
+                )
+            elif lost and self._attempts.get(job["id"], 0) < self.ATTEMPTS:
+                log.warning("job %s lost its Ray actor (%s); retrying once", job["id"], reason)
+                self._pending.appendleft(job)
+            else:
+                self._finish(
+                    job["id"],
+                    {"status": "failed", "error": f"the Ray worker was lost twice: {reason}" if lost else reason},
+                )

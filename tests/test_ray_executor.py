@@ -1,0 +1,82 @@
+"""The Ray executor (MPC_STUDIO_EXECUTOR=ray, server/jobs/ray_backend.py) against a real local
+Ray head (`ray start --head`, conftest.ray_head) and a real server subprocess: a batch of 40
+runs through the API, one member cancelled (DELETE /api/runs/{id}) and one whose Ray worker
+process is killed (SIGKILL) mid-run; Ray retries that task once and the run completes with one
+complete, ordered trajectory."""
+
+from __future__ import annotations
+
+import asyncio
+import os
+import signal
+import time
+
+import httpx
+import pytest
+from conftest import read_stream, stream_samples, wait_batch, wait_run
+
+from solvers import closed_loop, load_problem
+from solvers.spec import apply_overrides
+
+pytestmark = pytest.mark.distributed
+
+LONG = 300.0  # s of dc_servo:sine: 3000 steps, a few seconds of running
+
+
+def test_batch_of_40_on_ray_with_a_cancel_and_a_killed_worker(make_server, ray_head) -> None:
+    s = make_server(env={"MPC_STUDIO_EXECUTOR": "ray", "MPC_STUDIO_RAY_ADDRESS": ray_head, "MPC_STUDIO_VISER": "false"})
+    assert httpx.get(f"{s.url}/api/health", timeout=30).json()["executor"] == "ray"
+    members = [{"controller.weights.input_rates": [0.05 + 0.01 * i]} for i in range(38)]
+    members += [{"simulation.duration": LONG}, {"simulation.duration": LONG + 0.1}]
+    r = httpx.post(f"{s.url}/api/batches", json={"problem": "dc_servo:sine", "sweep": {"type": "list", "overrides": members}}, timeout=60)
+    assert r.status_code == 202, r.text
+    batch_id, ids = r.json()["id"], r.json()["runs"]
+    assert len(ids) == 40
+    cancel_id, kill_id = ids[38], ids[39]
+    # kill the Ray worker of member 39 once it has streamed some samples
+    run = wait_run(s.url, kill_id, timeout=120, until=lambda run: run["n_samples"] > 100)
+    pid = int(run["info"]["worker_pid"])
+    os.kill(pid, signal.SIGKILL)
+    # cancel member 38 (queued or running)
+    d = httpx.delete(f"{s.url}/api/runs/{cancel_id}", timeout=30)
+    assert d.status_code in (200, 202), d.text
+    batch = wait_batch(s.url, batch_id, timeout=600)
+    counts = batch["counts"]
+    assert counts.get("cancelled") == 1 and counts.get("succeeded") == 39, counts
+    assert httpx.get(f"{s.url}/api/runs/{cancel_id}", timeout=30).json()["status"] == "cancelled"
+    killed = httpx.get(f"{s.url}/api/runs/{kill_id}", timeout=30).json()
+    assert killed["status"] == "succeeded", killed
+    assert int(killed["info"]["worker_pid"]) != pid  # the retry ran in another worker process
+    # the retried run's trajectory is complete and equal to a local run of the same problem
+    traj = httpx.get(f"{s.url}/api/runs/{kill_id}/trajectory", timeout=60).json()
+    problem = apply_overrides(load_problem("dc_servo:sine"), {"simulation.duration": LONG + 0.1})
+    ref = closed_loop(problem).to_dict()
+    assert len(traj["t"]) == len(ref["t"]) and traj["u"] == ref["u"]
+    # every member's metrics are there, and they differ with the weights
+    costs = [row["cost"] for row in batch["table"]["rows"][:38]]
+    assert len(set(costs)) == 38
+    # a subscriber to the retried run (after the fact) gets the complete, ordered stream once
+    msgs = asyncio.run(read_stream(s.ws_url, kill_id, timeout=60))
+    samples, _ = stream_samples(msgs)
+    ks = [x["k"] for x in samples]
+    assert ks == list(range(len(ref["t"])))
+
+
+def test_live_update_and_timeout_on_ray(make_server, ray_head) -> None:
+    s = make_server(
+        env={"MPC_STUDIO_EXECUTOR": "ray", "MPC_STUDIO_RAY_ADDRESS": ray_head, "MPC_STUDIO_VISER": "false", "MPC_STUDIO_JOB_TIMEOUT_S": "8"}
+    )
+    # a live retune reaches the running task through its mailbox and is recorded
+    r = httpx.post(f"{s.url}/api/runs", json={"problem": "dc_servo:sine", "overrides": {"simulation.duration": 200.0}}, timeout=30)
+    run_id = r.json()["id"]
+    wait_run(s.url, run_id, timeout=120, until=lambda run: run["n_samples"] > 50)
+    p = httpx.patch(f"{s.url}/api/runs/{run_id}/parameters", json={"overrides": {"controller.weights.outputs": [5.0, 0.0]}}, timeout=30)
+    assert p.status_code in (200, 202), p.text
+    done = wait_run(s.url, run_id, timeout=120)
+    assert done["status"] == "succeeded" and done["changes"] and done["changes"][0]["overrides"] == {"controller.weights.outputs": [5.0, 0.0]}
+    # the job timeout (8 s from the job's start) ends a run that takes too long, saying why
+    t0 = time.monotonic()
+    r = httpx.post(f"{s.url}/api/runs", json={"problem": "dc_servo:sine", "overrides": {"simulation.duration": 20000.0}}, timeout=30)
+    late = wait_run(s.url, r.json()["id"], timeout=120)
+    assert late["status"] == "timeout" and "timeout" in (late["error"] or "") and time.monotonic() - t0 < 90, late
+    assert 0 < late["n_samples"] < 2_000_000  # it ran, and was stopped long before its end
