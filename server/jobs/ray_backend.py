@@ -32,7 +32,7 @@ import queue
 import threading
 import time
 from collections import deque
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 from .local import EventSink
@@ -43,6 +43,8 @@ log = logging.getLogger("mpc_studio.jobs.ray")
 POLL_S = 0.1
 #: the supervisor's wait between outbox reads when nothing happened (seconds)
 IDLE_S = 0.02
+#: how long one outbox read waits for a first message (the supervisor's idle tick)
+TAKE_WAIT_S = 0.05
 #: how long a job may wait for its actor to come up before the job timeout starts counting
 STARTUP_S = 120.0
 
@@ -50,13 +52,15 @@ STARTUP_S = 120.0
 class _RayConn:
     """The worker's pipe, inside a Ray task: messages to the outbox, updates from the mailbox."""
 
-    def __init__(self, job_id: str, outbox: Any, mailbox: Any) -> None:
-        self.job_id, self.outbox, self.mailbox = job_id, outbox, mailbox
+    def __init__(self, job_id: str, outbox: Any, mailbox: Any, attempt: int = 1) -> None:
+        self.job_id, self.outbox, self.mailbox, self.attempt = job_id, outbox, mailbox, attempt
+        self.seq = 0  # the threaded outbox may run one caller's puts out of order: number them
         self._inbox: deque[Any] = deque()
         self._next_check = 0.0
 
     def send(self, msg: Any) -> None:
-        ref = self.outbox.put.remote(msg)  # calls from one caller run in order on the actor
+        ref = self.outbox.put.remote((self.attempt, self.seq, msg))
+        self.seq += 1
         if msg[0] == "end":  # so every message is in the outbox when the task is done
             import ray
 
@@ -95,21 +99,28 @@ class _Runner:
 
         from .worker import _run_job
 
-        _run_job(_RayConn(job["id"], outbox, mailbox), job)  # type: ignore[arg-type]
+        _run_job(_RayConn(job["id"], outbox, mailbox, int(job.get("attempt", 1))), job)  # type: ignore[arg-type]
         return os.getpid()
 
 
 class _Outbox:
-    """Actor: the messages of every task, in arrival order, taken in batches by the supervisor."""
+    """Actor (threaded): the messages of every task, in arrival order; ``take`` waits up to
+    ``timeout`` for the first one, so the supervisor's read loop does not spin."""
 
     def __init__(self) -> None:
         self.msgs: list[Any] = []
+        self.cv = threading.Condition()
 
     def put(self, msg: Any) -> None:
-        self.msgs.append(msg)
+        with self.cv:
+            self.msgs.append(msg)
+            self.cv.notify_all()
 
-    def take(self) -> list[Any]:
-        out, self.msgs = self.msgs, []
+    def take(self, timeout: float = 0.0) -> list[Any]:
+        with self.cv:
+            if not self.msgs and timeout > 0:
+                self.cv.wait(timeout)
+            out, self.msgs = self.msgs, []
         return out
 
 
@@ -134,6 +145,8 @@ class _Slot:
     started: float = 0.0  # when it was assigned (monotonic)
     running_since: float | None = None  # when its "started" message came (monotonic)
     ending: str | None = None  # cancelled | timeout: set when we kill the actor
+    next_seq: int = 0  # the running attempt's next message
+    reorder: dict[int, Any] = field(default_factory=dict)  # its messages that came early
 
 
 class RayExecutor:
@@ -229,7 +242,9 @@ class RayExecutor:
 
         ray.init(address=self.address or "auto", ignore_reinit_error=True, log_to_driver=False, namespace="mpc-studio")
         self._ray = ray
-        self._outbox: Any = ray.remote(num_cpus=0)(_Outbox).remote()
+        # threaded (max_concurrency): puts go on while a take waits; one supervisor take at a time
+        # and one caller's puts in order keep the messages ordered
+        self._outbox: Any = ray.remote(_Outbox).options(num_cpus=0, max_concurrency=8).remote()
         self._mailbox: Any = ray.remote(num_cpus=0)(_Mailbox).remote()
         self._runner = ray.remote(_Runner)
         n = self.pool_size or max(1, int(ray.cluster_resources().get("CPU", 1)))
@@ -253,7 +268,7 @@ class RayExecutor:
                     self._finish(arg, {"status": "cancelled", "error": "cancelled while queued"})
             return
         self.connected.set()
-        self._take = self._outbox.take.remote()
+        self._take = self._outbox.take.remote(TAKE_WAIT_S)
         while True:
             busy = self._handle_commands()
             if self._stopping.is_set():
@@ -275,7 +290,7 @@ class RayExecutor:
             if not ready:
                 return
         msgs = self._ray.get(self._take)
-        self._take = self._outbox.take.remote()
+        self._take = self._outbox.take.remote(TAKE_WAIT_S)
         for msg in msgs:
             self._on_message(msg)
 
@@ -325,17 +340,28 @@ class RayExecutor:
                 return
             if s.job is None:
                 job = self._pending.popleft()
-                self._attempts[job["id"]] = self._attempts.get(job["id"], 0) + 1
+                self._attempts[job["id"]] = job["attempt"] = self._attempts.get(job["id"], 0) + 1
                 for o in job.pop("updates", []):
                     self._mailbox.put.remote(job["id"], o)
                 s.job, s.started, s.running_since, s.ending = job, time.monotonic(), None, None
+                s.next_seq, s.reorder = 0, {}
                 s.ref = s.actor.run.remote(job, self._outbox, self._mailbox)
 
-    def _on_message(self, msg: tuple[Any, ...]) -> None:
-        kind, job_id = msg[0], msg[1]
+    def _on_message(self, tagged: tuple[int, int, tuple[Any, ...]]) -> None:
+        """Put a task's message back in its order (the attempt's sequence number), then handle
+        every message that is now next in line."""
+        attempt, seq, msg = tagged
+        job_id = msg[1]
         slot = self._slot_of(job_id)
-        if slot is None or slot.ending is not None:
-            return  # a late message of a job that has ended or is being cancelled
+        if slot is None or slot.ending is not None or slot.job is None or attempt != slot.job.get("attempt"):
+            return  # a late message of a job that has ended, is being cancelled, or of a lost attempt
+        slot.reorder[seq] = msg
+        while slot.next_seq in slot.reorder and slot.job is not None:
+            self._handle(slot, slot.reorder.pop(slot.next_seq))
+            slot.next_seq += 1
+
+    def _handle(self, slot: _Slot, msg: tuple[Any, ...]) -> None:
+        kind, job_id = msg[0], msg[1]
         if kind == "started":
             slot.running_since = time.monotonic()
             with self._lock:
@@ -343,10 +369,15 @@ class RayExecutor:
             self._emit(job_id, "started", msg[2])
         elif kind == "samples":
             # a retried job sends its samples again from k = 0: forward only the new ones
+            # (and only the next ones in order: the forwarded samples stay one contiguous run)
             last = self._max_k.get(job_id, -1)
-            fresh = [(x, c) for x, c in zip(msg[2], msg[3], strict=False) if int(x.get("k", 0)) > last]
+            fresh = []
+            for x, c in zip(msg[2], msg[3], strict=False):
+                if int(x.get("k", 0)) == last + 1:
+                    fresh.append((x, c))
+                    last += 1
             if fresh:
-                self._max_k[job_id] = int(fresh[-1][0].get("k", last))
+                self._max_k[job_id] = last
                 self._emit(
                     job_id,
                     "samples",
