@@ -42,6 +42,7 @@ bench: $(STAMP)
 	$(PY) benchmarks/codegen_step.py
 	$(PY) benchmarks/codegen_rti.py
 	$(PY) benchmarks/codegen_cgmres.py
+	$(PY) benchmarks/batch_scaling.py
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check solvers server problems tests benchmarks
