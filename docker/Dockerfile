@@ -3,7 +3,7 @@
 # (`mpc-studio serve`), on PostgreSQL or the embedded SQLite file under /data.
 #
 #   docker build -f docker/Dockerfile -t mpc-studio .          (from the repository root)
-#   docker compose -f docker/compose.yaml up                    (api + postgres; see docker/README.md)
+#   docker compose -f docker/compose.yaml up                    (api, postgres, Ray head and worker; docker/README.md)
 
 # ---- build: a virtual environment with the pinned dependencies and the project ----------------
 FROM python:3.11-slim AS build
@@ -17,7 +17,7 @@ COPY problems ./problems
 COPY frontend ./frontend
 # editable: the server finds the studio's static files in /app/frontend beside /app/server
 RUN /opt/venv/bin/pip install --upgrade pip \
- && /opt/venv/bin/pip install -c constraints.txt -e ".[postgres]"
+ && /opt/venv/bin/pip install -c constraints.txt -e ".[postgres,ray]"
 
 # ---- run: the slim base, the environment and the sources, a non-root user ----------------------
 FROM python:3.11-slim AS run

@@ -77,6 +77,22 @@ def test_compose_parses_and_references_what_exists() -> None:
     assert all(p.startswith("127.0.0.1:") for p in api["ports"])  # published on the host's loopback only
 
 
+def test_compose_runs_the_api_on_a_ray_cluster_of_the_same_image() -> None:
+    c = compose()
+    svc = c["services"]
+    api = svc["api"]
+    assert api["environment"]["MPC_STUDIO_EXECUTOR"] == "ray"
+    host, port = api["environment"]["MPC_STUDIO_RAY_ADDRESS"].split(":")
+    assert host == "ray-head" and api["depends_on"]["ray-head"]["condition"] == "service_healthy"
+    head, worker = svc["ray-head"], svc["ray-worker"]
+    for s in (head, worker):
+        assert s["image"] == api["image"] and s["entrypoint"] == ["ray"] and "--block" in s["command"]
+    assert "--head" in head["command"] and f"--port={port}" in head["command"]
+    assert f"--address={host}:{port}" in worker["command"]
+    assert worker["depends_on"]["ray-head"]["condition"] == "service_healthy"
+    assert "ray" in " ".join(head["healthcheck"]["test"])
+
+
 def test_dockerfile_is_multi_stage_non_root_with_a_health_check() -> None:
     ins = instructions(DOCKER / "Dockerfile")
     st = stages(ins)
@@ -119,8 +135,12 @@ def test_copied_paths_exist_and_are_not_dockerignored() -> None:
     # the install uses the pinned constraints and an extra that exists
     extras = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["optional-dependencies"]
     run = " ".join(rest for word, rest in ins if word == "RUN")
-    m = re.search(r"-c constraints\.txt -e \"\.\[(\w+)\]\"", run)
-    assert m and m.group(1) in extras and any("psycopg" in d for d in extras[m.group(1)])
+    m = re.search(r"-c constraints\.txt -e \"\.\[([\w,]+)\]\"", run)
+    assert m
+    wanted = m.group(1).split(",")
+    assert set(wanted) <= set(extras)
+    deps = [d for e in wanted for d in extras[e]]
+    assert any("psycopg" in d for d in deps) and any(d.startswith("ray") for d in deps)
 
 
 def test_the_health_check_command_works_against_a_real_server(make_server, tmp_path: Path) -> None:

@@ -2,7 +2,7 @@
 
 ``MPC_STUDIO_EXECUTOR=ray`` with ``MPC_STUDIO_RAY_ADDRESS`` = the cluster's GCS address
 (``host:port``, as ``ray.init(address=...)`` takes it) or ``auto``. Jobs run on a pool of
-``_Runner`` actors, one per CPU of the cluster: warm worker processes that import the numerics
+``_Runner`` actors, one per CPU of the cluster (grown when nodes join): warm worker processes that import the numerics
 once (a fresh Ray worker spends seconds importing CasADi and the solvers, and Ray ends workers
 that stay idle for 10 s), as the local executor keeps warm processes. Each job is one actor
 task (``_Runner.run``) running the local worker's own job code (server.jobs.worker._run_job)
@@ -45,6 +45,8 @@ POLL_S = 0.1
 IDLE_S = 0.02
 #: how long one outbox read waits for a first message (the supervisor's idle tick)
 TAKE_WAIT_S = 0.05
+#: how often the pool follows the cluster's CPU count (nodes that join later)
+RESIZE_S = 5.0
 #: how long a job may wait for its actor to come up before the job timeout starts counting
 STARTUP_S = 120.0
 
@@ -269,10 +271,14 @@ class RayExecutor:
             return
         self.connected.set()
         self._take = self._outbox.take.remote(TAKE_WAIT_S)
+        next_resize = time.monotonic() + RESIZE_S
         while True:
             busy = self._handle_commands()
             if self._stopping.is_set():
                 break
+            if self.pool_size is None and time.monotonic() >= next_resize:
+                next_resize = time.monotonic() + RESIZE_S
+                self._grow()
             self._assign()
             self._drain(IDLE_S if not busy else 0.0)
             self._check_slots()
@@ -281,6 +287,16 @@ class RayExecutor:
                 self._ray.kill(s.actor)
             except Exception:
                 pass
+
+    def _grow(self) -> None:
+        """Nodes that joined since: one more actor per new CPU (the pool never shrinks; a lost
+        node's actors die and are replaced, and Ray queues them until there is room)."""
+        try:
+            n = int(self._ray.cluster_resources().get("CPU", 0))
+        except Exception:
+            return
+        for _ in range(n - len(self._slots)):
+            self._slots.append(_Slot(actor=self._new_actor()))
 
     def _drain(self, timeout: float | None) -> None:
         """Process the outstanding outbox read if it is back within ``timeout`` (None: wait for
