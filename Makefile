@@ -5,7 +5,7 @@ PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 EXTRAS ?= test,bench
 
-.PHONY: serve test bench lint venv clean browser postgres
+.PHONY: serve test bench lint venv clean browser postgres ctools
 
 $(STAMP): pyproject.toml constraints.txt
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -28,7 +28,11 @@ browser:
 postgres:
 	@ls /usr/lib/postgresql/*/bin/pg_ctl >/dev/null 2>&1 || (apt-get update -qq && apt-get install -y -qq postgresql >/dev/null)
 
-test: $(STAMP) browser postgres
+# gcc, make and cmake for the C bundle tests (they build the exported code)
+ctools:
+	@command -v gcc >/dev/null 2>&1 && command -v make >/dev/null 2>&1 && command -v cmake >/dev/null 2>&1 || (apt-get update -qq && apt-get install -y -qq gcc make cmake >/dev/null)
+
+test: $(STAMP) browser postgres ctools
 	$(VENV)/bin/ruff check solvers server problems tests benchmarks
 	$(VENV)/bin/mypy solvers server
 	$(PY) -m pytest --durations=15 $(PYTEST_ARGS)

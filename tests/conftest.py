@@ -18,6 +18,17 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 
 
+def problem_case(case: str) -> Any:
+    """A library reference, optionally with ``|form`` for controller.solver_options.qp_form
+    (e.g. ``dc_servo|sparse``): the parametrization the QP-form tests share."""
+    from solvers import load_problem
+    from solvers.spec import apply_overrides
+
+    name, _, form = case.partition("|")
+    problem = load_problem(name)
+    return apply_overrides(problem, {"controller.solver_options.qp_form": form}) if form else problem
+
+
 def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))

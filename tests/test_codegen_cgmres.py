@@ -5,7 +5,6 @@ example run."""
 from __future__ import annotations
 
 import re
-import shutil
 import subprocess
 from pathlib import Path
 
@@ -14,10 +13,6 @@ import pytest
 
 from solvers import load_problem
 from solvers.codegen import export
-
-pytestmark = pytest.mark.skipif(
-    shutil.which("gcc") is None or shutil.which("make") is None, reason="needs gcc and make"
-)
 
 MAX_RE = re.compile(r"(\d+) steps, max \|u - u_recorded\| = ([0-9.eE+-]+)")
 
@@ -91,7 +86,6 @@ def test_closed_loop_example_damps_like_python(bundle: tuple[Path, object]) -> N
     assert np.all((data[:, 3] >= 0.0) & (data[:, 3] <= 1.0))
 
 
-@pytest.mark.skipif(shutil.which("cmake") is None, reason="needs cmake")
 def test_cmake_build(bundle: tuple[Path, object], tmp_path: Path) -> None:
     root, _ = bundle
     build = tmp_path / "build"

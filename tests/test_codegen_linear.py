@@ -6,23 +6,18 @@ from __future__ import annotations
 
 import io
 import re
-import shutil
 import subprocess
 import zipfile
 from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import problem_case
 
 from solvers import design, load_problem
 from solvers.codegen import export
 from solvers.codegen.common import c_comment
 from solvers.simulate import closed_loop
-from solvers.spec import apply_overrides
-
-pytestmark = pytest.mark.skipif(
-    shutil.which("gcc") is None or shutil.which("make") is None, reason="needs gcc and make"
-)
 
 
 def _extract(bundle, root: Path) -> Path:
@@ -41,20 +36,13 @@ def _make_check(folder: Path) -> float:
     return float(m.group(1))
 
 
-def _problem(case: str):
-    """A library reference, optionally with `|form` for controller.solver_options.qp_form."""
-    name, _, form = case.partition("|")
-    problem = load_problem(name)
-    return apply_overrides(problem, {"controller.solver_options.qp_form": form}) if form else problem
-
-
 # dc_servo's own QP is the condensed one (3 variables); `|sparse` exports its sparse QP (43)
 CASES = ["double_integrator", "dc_servo", "dc_servo:sine", "dc_servo|sparse", "mass_spring:preview", "double_integrator|condensed"]
 
 
 @pytest.mark.parametrize("ref", CASES)
 def test_bundle_replays_the_recorded_run(ref: str, tmp_path: Path) -> None:
-    problem = _problem(ref)
+    problem = problem_case(ref)
     traj = closed_loop(problem)
     bundle = export(problem, traj)
     folder = _extract(bundle, tmp_path)
@@ -98,7 +86,6 @@ def test_closed_loop_example_reproduces_the_python_run(tmp_path: Path) -> None:
     assert np.max(np.abs(cl[:, 1 + ny :] - np.asarray(traj.u))) < 1e-6
 
 
-@pytest.mark.skipif(shutil.which("cmake") is None, reason="needs cmake")
 def test_bundle_builds_with_cmake_and_passes_ctest(tmp_path: Path) -> None:
     folder = _extract(export("double_integrator"), tmp_path)
     for cmd in (["cmake", "-S", ".", "-B", "build"], ["cmake", "--build", "build", "-j2"]):

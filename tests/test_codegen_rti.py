@@ -15,10 +15,6 @@ from solvers import ProblemError, load_problem
 from solvers.codegen import export
 from solvers.simulate import closed_loop
 
-pytestmark = pytest.mark.skipif(
-    shutil.which("gcc") is None or shutil.which("make") is None, reason="needs gcc and make"
-)
-
 
 def _write(bundle, root: Path) -> Path:
     for rel, data in bundle.files.items():
@@ -84,7 +80,6 @@ def test_interior_point_fallback_replays_too(quadrotor_bundle, tmp_path: Path) -
     assert _max_diff(run.stdout) <= 1e-5
 
 
-@pytest.mark.skipif(shutil.which("cmake") is None, reason="needs cmake")
 def test_quadrotor_rti_builds_with_cmake(quadrotor_bundle, tmp_path: Path) -> None:
     bundle, root = quadrotor_bundle
     src = tmp_path / "b"

@@ -37,9 +37,9 @@ import control
 import cvxpy as cp
 import numpy as np
 import pytest
+from conftest import problem_case
 
-from solvers import closed_loop, design, iter_closed_loop, load_problem
-from solvers.spec import apply_overrides
+from solvers import closed_loop, design, iter_closed_loop
 
 CASES = [
     "tracking_example",
@@ -56,12 +56,6 @@ CASES = [
     "tracking_example:rate_bounds|condensed",
 ]
 
-
-def _problem(case: str):
-    """A case is a library reference, optionally with `|form` for solver_options.qp_form."""
-    name, _, form = case.partition("|")
-    problem = load_problem(name)
-    return apply_overrides(problem, {"controller.solver_options.qp_form": form}) if form else problem
 
 CLARABEL_OPTS = {
     "tol_gap_abs": 1e-10,
@@ -389,7 +383,7 @@ class Run:
 
 
 def _run(name: str) -> Run:
-    problem = _problem(name)
+    problem = problem_case(name)
     ctrl = design(problem)
     ref = build_reference(problem, ctrl)
     sl = ctrl.design.theta_slices()
@@ -573,7 +567,7 @@ def test_slack_is_the_reference_slack(run: Run) -> None:
 
 def test_same_as_closed_loop(run: Run) -> None:
     """The loop checked here is the library's closed loop."""
-    traj = closed_loop(_problem(run.name))
+    traj = closed_loop(problem_case(run.name))
     np.testing.assert_array_equal(traj.u, run.array("u"))
     assert traj.status == [s.status for s in run.steps]
 

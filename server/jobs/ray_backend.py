@@ -206,9 +206,6 @@ class RayExecutor:
         with self._lock:
             return self._status.get(job_id)
 
-    def worker_pids(self) -> dict[str, int]:
-        return {}
-
     def stop(self, timeout: float = 5.0) -> list[str]:
         """Kill every actor; returns the ids of jobs that were queued or running."""
         self._stopping.set()

@@ -373,12 +373,6 @@ class LinearMPC(LinearControllerBase):
         self._init_theta()
         self._N, self._nmv, self._n = design.N, design.nmv, design.n
         lay = qp.layout
-        T = np.zeros((design.N, len(design.blocks)))
-        j = 0
-        for b, length in enumerate(design.blocks):
-            T[j : j + length, b] = 1.0
-            j += length
-        self._T = T
         self._u_sl, self._x_sl, self._eps = lay.u, lay.x, lay.eps
         self._quiet = qp.n_eq == 0
         # the plan and the predicted states as affine maps of (z, theta): in the sparse form U
