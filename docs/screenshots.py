@@ -7,8 +7,9 @@ Starts a server on a free loopback port with a throwaway data directory, drives 
 chromium through Playwright (non-loopback requests are blocked, as in the tests) and writes:
 studio-tune.png (a finished dc_servo run), studio-compare.png (the quadrotor under Ipopt,
 SQP-RTI, C/GMRES and ParNMPC overlaid with the metrics table), studio-analyses.png (the
-frequency analysis and review of dc_servo), studio-batches.png (a weight sweep) and
-studio-3d.png (cartpole in the viser view).
+frequency analysis and review of dc_servo), studio-batches.png (a weight sweep),
+studio-search.png (a TPE search of dc_servo's weights for the least tracking error) and
+studio-3d.png (cartpole in the viser view). ``--only search`` takes one of them.
 """
 
 from __future__ import annotations
@@ -48,6 +49,7 @@ def wait(url: str, run_id: str, timeout: float = 300.0) -> dict:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", type=Path, default=ROOT / "docs" / "img")
+    ap.add_argument("--only", choices=["search"], help="take only this screenshot")
     args = ap.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
     from playwright.sync_api import sync_playwright
@@ -79,7 +81,11 @@ def main() -> None:
 
                 ctx.route("**/*", guard)
                 page = ctx.new_page()
-                shots(page, url, args.out)
+                if args.only == "search":
+                    search_shot(page, url, args.out)
+                else:
+                    shots(page, url, args.out)
+                    search_shot(page, url, args.out)
                 browser.close()
                 if external:
                     raise SystemExit(f"the studio tried non-loopback requests: {external}")
@@ -159,6 +165,35 @@ def shots(page, url: str, out: Path) -> None:  # noqa: ANN001
     page.wait_for_timeout(1500)
     page.screenshot(path=str(out / "studio-3d.png"))
     print("studio-3d.png")
+
+
+def search_shot(page, url: str, out: Path) -> None:  # noqa: ANN001
+    """A 40-trial TPE search over dc_servo's two weights: the least integrated tracking error
+    of the load angle, with the input's total variation and the soft torque bound held."""
+    open_page(page, url, "dc_servo")
+    page.click("nav#tabs button[data-tab='batches']")
+    page.wait_for_function("document.querySelector('#batch-problem').textContent.startsWith('dc_servo')")
+    page.select_option("#batch-mode", "search")
+    rows = "#batch-rows .sweep-row"
+    for i, (path, lo, hi) in enumerate([("controller.weights.outputs.0", "0.01", "10"), ("controller.weights.input_rates.0", "0.01", "10")]):
+        if i:
+            page.click("#batch-add")
+        row = f"{rows}:nth-child({i + 1})"
+        page.fill(f"{row} input.path", path)
+        page.fill(f"{row} input.low", lo)
+        page.fill(f"{row} input.high", hi)
+        page.check(f"{row} input.log")
+    page.fill("#search-trials", "40")
+    page.fill("#objective-metric", "iae.thetaL_out")
+    for metric, bound in (("input_tv", "450"), ("max_violation", "0.001")):
+        page.click("#objective-add")
+        page.fill("#objective-constraints .constraint-row:last-child input.path", metric)
+        page.fill("#objective-constraints .constraint-row:last-child input.num", bound)
+    page.click("#batch-launch")
+    page.wait_for_function("document.querySelector('#search-summary').textContent.includes('40/40 trials')", timeout=300_000)
+    page.wait_for_timeout(800)
+    page.screenshot(path=str(out / "studio-search.png"), full_page=True)
+    print("studio-search.png", page.inner_text("#search-summary"))
 
 
 if __name__ == "__main__":

@@ -1,7 +1,10 @@
-// The Batches panel: a sweep editor (grid or random over any override path; the current
-// problem's weights are suggested), launch (POST /api/batches), a progress bar (polling
-// GET /api/batches/{id}), the metrics table, a scatter plot of two chosen columns, the CSV
-// download, cancel, and "overlay selected members" in the Tune tab's plots.
+// The Batches panel: a sweep editor (grid or random over any override path, or a tuning
+// search that minimizes a metric under constraints; the current problem's weights are
+// suggested), launch (POST /api/batches), a progress bar (polling GET /api/batches/{id}),
+// the metrics table, a scatter plot of two chosen columns, the CSV download, cancel, and
+// "overlay selected members" in the Tune tab's plots. A search also gets its evidence: the
+// best trial against the baseline ("apply to the Tune form"), a convergence plot and the
+// table of trials with their objective, constraint metrics and feasibility.
 // Plain ES module, no build step; mountBatches is called once by studio.js.
 
 import { api, postJSON, sleep, el, fmt, PLOT_CONFIG, COLORS } from "./api.js";
@@ -74,6 +77,15 @@ export function suggestPaths(problem) {
   return out;
 }
 
+// metric names a run of the problem reports (the objective's and constraints' choices)
+export function metricNames(problem) {
+  const out = ["iae", "settling_time_s", "steady_state_error", "input_tv", "max_violation", "cost", "solve_time_p95_s", "iterations_mean"];
+  const model = (problem && problem.model) || {};
+  for (const s of model.outputs || []) out.push(`iae.${s.name}`, `settling_time_s.${s.name}`, `steady_state_error.${s.name}`);
+  for (const s of model.inputs || []) out.push(`input_tv.${s.name}`);
+  return out;
+}
+
 // four grid values around a current value v (v/2, v, 2v, 4v; integers for integer fields)
 function defaultGrid(v, path) {
   if (typeof v !== "number") return "";
@@ -107,13 +119,48 @@ export function mountBatches(root, ctx) {
   const datalist = el("datalist", { id: "batch-paths" });
   const modeSel = el("select", { id: "batch-mode", "aria-label": "sweep type" },
     el("option", { value: "grid" }, "grid (every combination)"),
-    el("option", { value: "random" }, "random (uniform samples)"));
+    el("option", { value: "random" }, "random (uniform samples)"),
+    el("option", { value: "search" }, "search (tune: minimize a metric)"));
   const rowsBox = el("div", { id: "batch-rows", class: "sweep-rows" });
   const samples = el("input", { id: "batch-samples", type: "number", min: "1", value: "8", class: "num" });
   const seed = el("input", { id: "batch-seed", type: "number", value: "0", class: "num" });
   const randomOpts = el("div", { class: "sweep-random", hidden: true },
     el("label", {}, "samples ", samples), el("label", {}, "seed ", seed),
     el("span", { class: "field-error", dataset: { for: "sweep.samples sweep.seed sweep.log" } }));
+  // ---- search options and the objective
+  const trials = el("input", { id: "search-trials", type: "number", min: "1", value: "30", class: "num" });
+  const method = el("select", { id: "search-method", "aria-label": "search method" },
+    el("option", { value: "tpe" }, "TPE (model-based)"), el("option", { value: "random" }, "random search"));
+  const sseed = el("input", { id: "search-seed", type: "number", value: "0", class: "num" });
+  const parallel = el("input", { id: "search-parallel", type: "number", min: "1", placeholder: "workers", class: "num" });
+  const searchOpts = el("div", { class: "sweep-random search-only" },
+    el("label", {}, "trials ", trials), el("label", {}, "method ", method), el("label", {}, "seed ", sseed),
+    el("label", { title: "trials per generation; the same seed and parallel give the same proposals" }, "parallel ", parallel),
+    el("span", { class: "field-error", id: "search-options-error" }));
+  const metrics = el("datalist", { id: "batch-metrics" });
+  const objMetric = el("input", { id: "objective-metric", type: "text", list: "batch-metrics", value: "iae", spellcheck: "false", "aria-label": "objective metric" });
+  const consBox = el("div", { id: "objective-constraints" });
+  const addCons = el("button", { type: "button", id: "objective-add", class: "link" }, "+ add a constraint");
+  const objError = el("div", { class: "field-error", id: "objective-error" });
+  const objective = el("div", { class: "objective search-only" },
+    el("div", { class: "row" }, el("label", {}, "minimize ", objMetric)),
+    el("div", { class: "small muted" }, "subject to"), consBox, addCons, objError, metrics);
+  const cons = [];
+  function addConstraint(metric = "", op = "max", value = "") {
+    const c = {};
+    c.metric = el("input", { type: "text", class: "path", list: "batch-metrics", value: metric, spellcheck: "false", "aria-label": "constraint metric" });
+    c.op = el("select", { "aria-label": "bound" }, el("option", { value: "max" }, "≤"), el("option", { value: "min" }, "≥"));
+    c.op.value = op;
+    c.value = el("input", { type: "text", class: "num", value, "aria-label": "bound value" });
+    c.remove = el("button", { type: "button", class: "icon", title: "remove this constraint", "aria-label": "remove" }, "×");
+    c.el = el("div", { class: "constraint-row" }, c.metric, c.op, c.value, c.remove);
+    c.remove.addEventListener("click", () => { cons.splice(cons.indexOf(c), 1); c.el.remove(); });
+    cons.push(c);
+    consBox.append(c.el);
+    return c;
+  }
+  addCons.addEventListener("click", () => addConstraint().metric.focus());
+
   const addBtn = el("button", { type: "button", id: "batch-add", class: "link" }, "+ add a path");
   const launchBtn = el("button", { type: "button", id: "batch-launch", class: "primary" }, "Launch sweep");
   const cancelBtn = el("button", { type: "button", id: "batch-cancel", disabled: true }, "Cancel");
@@ -129,6 +176,12 @@ export function mountBatches(root, ctx) {
     rowsBox, datalist,
     el("div", { class: "row" }, addBtn),
     randomOpts,
+    searchOpts,
+    objective,
+    el("p", { class: "hint small search-only" },
+      "Each trial's settings are proposed from the metrics of the trials before it (Optuna's TPE after a random start, or random search), ",
+      "one generation of 'parallel' trials at a time. Member 0 is the problem as given, for comparison. ",
+      "Metrics: iae, settling_time_s, steady_state_error (per output as name.<output>), input_tv, max_violation, cost, solve_time_p95_s, ..."),
     el("p", { class: "hint small grid-only" },
       "Values are comma-separated; each may be JSON (a list such as [0.1, 0] for a whole weight vector). ",
       "Every combination of the paths' values is one member."),
@@ -165,7 +218,19 @@ export function mountBatches(root, ctx) {
       el("div", { class: "row" }, el("label", {}, "x ", xSel), el("label", {}, "y ", ySel))),
     scatter);
 
-  root.replaceChildren(el("div", { class: "batches-layout" }, editor, el("div", { class: "batches-main" }, results, plotCard)));
+  // ---- a search's evidence
+  const applyBtn = el("button", { type: "button", id: "search-apply", class: "primary", disabled: true, title: "set the best trial's settings in the Tune form" }, "Apply best to the Tune form");
+  const summary = el("p", { id: "search-summary" });
+  const bestBox = el("table", { id: "search-best", class: "grid small" });
+  const convergence = el("div", { id: "search-convergence", class: "plot convergence" });
+  const evidenceTable = el("table", { id: "search-evidence", class: "grid batch-table" });
+  const searchCard = el("section", { class: "card search-results", hidden: true },
+    el("div", { class: "row spread" }, el("h3", {}, "Search"), applyBtn),
+    summary, bestBox, convergence,
+    el("h4", {}, "Evidence"), el("div", { class: "table-wrap" }, evidenceTable));
+
+  root.replaceChildren(el("div", { class: "batches-layout" }, editor, el("div", { class: "batches-main" }, searchCard, results, plotCard)));
+  new ResizeObserver(() => { if (convergence.offsetWidth && convergence.data) Plotly.Plots.resize(convergence); }).observe(convergence);
   // a plot drawn while its tab was hidden has the wrong size: resize it when it shows
   new ResizeObserver(() => { if (scatter.offsetWidth && scatter.data) Plotly.Plots.resize(scatter); }).observe(scatter);
 
@@ -177,11 +242,14 @@ export function mountBatches(root, ctx) {
     r.low = el("input", { type: "text", class: "num low", placeholder: "low", value: low, "aria-label": "low" });
     r.high = el("input", { type: "text", class: "num high", placeholder: "high", value: high, "aria-label": "high" });
     r.log = el("input", { type: "checkbox", class: "log", "aria-label": "log-uniform" });
+    r.int = el("input", { type: "checkbox", class: "int", "aria-label": "integer" });
+    if (/horizon$/.test(path)) r.int.checked = true;
     r.current = el("span", { class: "current muted small" });
     r.error = el("div", { class: "field-error" });
     r.remove = el("button", { type: "button", class: "icon", title: "remove this path", "aria-label": "remove" }, "×");
     r.grid = el("span", { class: "grid-only" }, r.values);
-    r.rand = el("span", { class: "random-only" }, r.low, r.high, el("label", { class: "small" }, r.log, " log"));
+    r.rand = el("span", { class: "random-only" }, r.low, r.high, el("label", { class: "small" }, r.log, " log"),
+      el("label", { class: "small search-only" }, r.int, " int"));
     r.el = el("div", { class: "sweep-row" },
       el("div", { class: "sweep-line" }, r.path, r.grid, r.rand, r.remove),
       r.current, r.error);
@@ -190,6 +258,7 @@ export function mountBatches(root, ctx) {
       showCurrent(r);
       // a suggestion picked into an empty row: values around the current one
       if (suggestions.some((s) => s.path === r.path.value.trim())) prefill(r);
+      r.int.checked = /horizon$/.test(r.path.value.trim());
       updateCount();
     });
     for (const i of [r.values, r.low, r.high]) i.addEventListener("input", () => { state.touched = true; updateCount(); });
@@ -237,6 +306,7 @@ export function mountBatches(root, ctx) {
     state.mode = modeSel.value;
     root.dataset.mode = state.mode;
     randomOpts.hidden = state.mode !== "random";
+    root.dataset.search = state.mode === "search" ? "1" : "";
     renderHead();
     updateCount();
   }
@@ -256,19 +326,33 @@ export function mountBatches(root, ctx) {
       for (const r of rows) grid[r.path.value.trim()] = splitValues(r.values.value).map(parseValue);
       return { type: "grid", grid };
     }
-    const ranges = {}, log = [];
+    const ranges = {}, log = [], integer = [];
     for (const r of rows) {
       const p = r.path.value.trim();
       ranges[p] = [numberOr(r.low.value), numberOr(r.high.value)];
       if (r.log.checked) log.push(p);
+      if (r.int.checked) integer.push(p);
+    }
+    if (state.mode === "search") {
+      const out = { type: "search", ranges, log, integer, trials: numberOr(trials.value), method: method.value, seed: numberOr(sseed.value) };
+      if (String(parallel.value).trim()) out.parallel = numberOr(parallel.value);
+      return out;
     }
     return { type: "random", ranges, samples: numberOr(samples.value), seed: numberOr(seed.value), log };
+  }
+
+  function objectiveBody() {
+    return {
+      metric: objMetric.value.trim(),
+      constraints: cons.filter((c) => c.metric.value.trim()).map((c) => ({ metric: c.metric.value.trim(), [c.op.value]: numberOr(c.value.value) })),
+    };
   }
 
   function updateCount() {
     const s = sweepBody();
     const n = s.type === "grid"
       ? (Object.keys(s.grid).length ? Object.values(s.grid).reduce((a, v) => a * v.length, 1) : 0)
+      : s.type === "search" ? (Object.keys(s.ranges).length && typeof s.trials === "number" ? s.trials + 1 : 0)
       : (Object.keys(s.ranges).length && typeof s.samples === "number" ? s.samples : 0);
     countEl.textContent = n ? `${n} member${n === 1 ? "" : "s"}` : "no members yet";
   }
@@ -278,6 +362,7 @@ export function mountBatches(root, ctx) {
     errorsEl.replaceChildren();
     for (const r of state.rows) { r.error.textContent = ""; r.el.classList.remove("invalid"); }
     root.querySelectorAll(".sweep-random .field-error").forEach((e) => { e.textContent = ""; });
+    objError.textContent = "";
   }
 
   function rowFor(path) {
@@ -315,9 +400,14 @@ export function mountBatches(root, ctx) {
         const o = members ? members(i) : null;
         const what = o ? Object.entries(o).map(([p, v]) => `${p} = ${JSON.stringify(v)}`).join(", ") : "";
         text = `member ${i}${what ? ` (${what})` : ""}${m[2] && !row ? ` at ${m[2]}` : ""}: ${d.message}`;
-      } else if (/^sweep\.(samples|seed|log)/.test(path)) {
-        const slot = root.querySelector(".sweep-random .field-error");
+      } else if (/^sweep\.(samples|seed|log|trials|method|parallel|integer|startup)/.test(path)) {
+        const slot = sweep.type === "search" ? root.querySelector("#search-options-error") : root.querySelector(".sweep-random .field-error");
         slot.textContent = `${path.slice(6)}: ${d.message}`;
+        continue;
+      } else if (path.startsWith("objective")) {
+        const m2 = /^objective\.constraints\.(\d+)/.exec(path);
+        if (m2 && cons.filter((c) => c.metric.value.trim())[Number(m2[1])]) cons.filter((c) => c.metric.value.trim())[Number(m2[1])].el.classList.add("invalid");
+        objError.textContent = objError.textContent ? `${objError.textContent}; ${path}: ${d.message}` : `${path}: ${d.message}`;
         continue;
       }
       if (row) {
@@ -335,6 +425,8 @@ export function mountBatches(root, ctx) {
     clearErrors();
     const sweep = sweepBody();
     const body = { problem: ctx.problemRef(), overrides: (ctx.overrides && ctx.overrides()) || {}, sweep };
+    if (sweep.type === "search") body.objective = objectiveBody();
+    for (const c of cons) c.el.classList.remove("invalid");
     launchBtn.disabled = true;
     let created;
     try {
@@ -445,6 +537,60 @@ export function mountBatches(root, ctx) {
     table.replaceChildren(el("thead", {}, head), el("tbody", {}, body));
     fillColumnSelects(columns, rows);
     syncSelection();
+    if (b.search) renderSearch(b.search); else searchCard.hidden = true;
+  }
+
+  function renderSearch(sr) {
+    searchCard.hidden = false;
+    const obj = sr.objective.metric;
+    const cons = sr.objective.constraints.map((c) => `${c.metric} ${c.max !== null && c.max !== undefined ? `≤ ${c.max}` : ""}${c.min !== null && c.min !== undefined ? ` ≥ ${c.min}` : ""}`).join(", ");
+    const base = sr.baseline;
+    const best = sr.best;
+    const baseText = base ? (base.value === null ? `baseline: ${base.reason || base.status}` : `baseline ${fmt(base.value)}${base.feasible ? "" : " (infeasible)"}`) : "no baseline";
+    summary.textContent = `${sr.method === "tpe" ? "TPE" : "random search"}, seed ${sr.seed}, ${sr.parallel} per generation: ${sr.done}/${sr.trials} trials, ${sr.feasible} feasible. `
+      + `Minimize ${obj}${cons ? ` subject to ${cons}` : ""}. `
+      + (best ? `Best: trial ${best.trial}, ${obj} = ${fmt(best.objective)}${best.feasible ? "" : " (no trial is feasible: least violation)"}; ${baseText}.` : `No result yet; ${baseText}.`)
+      + (sr.stopped ? ` Stopped: ${sr.stopped}.` : "");
+    summary.dataset.best = best ? String(best.objective) : "";
+    summary.dataset.baseline = base && base.value !== null ? String(base.value) : "";
+    applyBtn.disabled = !best;
+    applyBtn.onclick = () => best && ctx.applyOverrides && ctx.applyOverrides(best.settings);
+    bestBox.replaceChildren(...(best ? Object.entries(best.settings).map(([p, v]) =>
+      el("tr", {}, el("th", { class: "mono" }, p), el("td", { class: "num", dataset: { path: p, value: JSON.stringify(v) } }, cellText(v)),
+        el("td", { class: "muted small" }, `now ${cellText(currentValue(p))}`))) : []));
+    // convergence: each trial's objective (feasible filled, infeasible open), the best so far, the baseline
+    const rows = sr.rows;
+    const feas = rows.filter((r) => r.feasible && r.objective !== null);
+    const infeas = rows.filter((r) => !r.feasible && r.objective !== null);
+    const traces = [
+      { x: feas.map((r) => r.trial), y: feas.map((r) => r.objective), mode: "markers", type: "scatter", name: "feasible", marker: { color: COLORS[0], size: 8 } },
+      { x: infeas.map((r) => r.trial), y: infeas.map((r) => r.objective), mode: "markers", type: "scatter", name: "infeasible", marker: { color: "#999", size: 8, symbol: "x-open" },
+        text: infeas.map((r) => r.reason || ""), hovertemplate: "trial %{x}: %{y}<br>%{text}<extra></extra>" },
+      { x: rows.map((r) => r.trial), y: rows.map((r) => r.best_so_far), mode: "lines", type: "scatter", name: "best so far", line: { color: COLORS[1], shape: "hv" }, connectgaps: false },
+    ];
+    const shapes = base && base.value !== null ? [{ type: "line", xref: "paper", x0: 0, x1: 1, y0: base.value, y1: base.value, line: { dash: "dash", color: "#666" } }] : [];
+    const ys = [...feas, ...infeas].map((r) => r.objective).concat(base && base.value !== null ? [base.value] : []);
+    const logy = ys.length && ys.every((v) => v > 0) && Math.max(...ys) / Math.min(...ys) > 8;
+    Plotly.react(convergence, traces, {
+      margin: { t: 12, r: 16, b: 40, l: 64 }, height: 240, showlegend: true, legend: { orientation: "h", y: -0.25 },
+      xaxis: { title: { text: "trial" }, zeroline: false }, yaxis: { title: { text: obj }, type: logy ? "log" : "linear", zeroline: false },
+      shapes, annotations: shapes.length ? [{ text: "baseline", x: 1, xref: "paper", xanchor: "right", y: base.value, showarrow: false, yshift: 8, font: { color: "#666", size: 10 } }] : [],
+    }, PLOT_CONFIG);
+    // the evidence table
+    const paths = Object.keys(sr.rows[0] ? sr.rows[0].settings : {});
+    const consCols = sr.objective.constraints.map((c) => c.metric).filter((c, i, a) => a.indexOf(c) === i);
+    const label = (c) => c.replace(/^controller\.weights\./, "w.").replace(/^controller\./, "");
+    const head = el("tr", {}, el("th", {}, "trial"), el("th", {}, "status"), ...paths.map((p) => el("th", { class: "num", title: p }, label(p))),
+      el("th", { class: "num" }, obj), ...consCols.map((c) => el("th", { class: "num" }, c)), el("th", {}, "feasible"), el("th", {}, "why not"));
+    const body = rows.map((r) => el("tr", { dataset: { trial: r.trial, id: r.id }, class: [best && r.trial === best.trial ? "best" : "", r.feasible ? "" : "infeasible"].join(" ").trim() },
+      el("td", { class: "num" }, String(r.trial)), el("td", { class: `status status-${r.status}` }, r.status),
+      ...paths.map((p) => el("td", { class: "num" }, cellText(r.settings[p]))),
+      el("td", { class: "num", dataset: { col: "objective" } }, cellText(r.objective)),
+      ...consCols.map((c) => el("td", { class: "num" }, cellText(r.constraints[c]))),
+      el("td", {}, r.status === "queued" || r.status === "running" ? "" : r.feasible ? "yes" : "no"),
+      el("td", { class: "small muted" }, r.reason || "")));
+    evidenceTable.replaceChildren(el("thead", {}, head), el("tbody", {}, body));
+    window.studioBatches.search = sr;
   }
 
   const bestRow = (rows) => {
@@ -527,6 +673,7 @@ export function mountBatches(root, ctx) {
   function problemChanged() {
     const p = ctx.problem ? ctx.problem() : null;
     suggestions = suggestPaths(p);
+    metrics.replaceChildren(...metricNames(p).map((m) => el("option", { value: m })));
     datalist.replaceChildren(...suggestions.map((s) => el("option", { value: s.path, label: s.label })));
     const ref = ctx.problemRef ? ctx.problemRef() : null;
     const o = (ctx.overrides && ctx.overrides()) || {};
@@ -545,6 +692,7 @@ export function mountBatches(root, ctx) {
 
   modeSel.addEventListener("change", () => { state.touched = true; applyMode(); });
   samples.addEventListener("input", updateCount);
+  trials.addEventListener("input", updateCount);
   addBtn.addEventListener("click", () => { state.touched = true; addRow().path.focus(); });
   launchBtn.addEventListener("click", launch);
   cancelBtn.addEventListener("click", cancel);

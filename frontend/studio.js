@@ -744,8 +744,24 @@ function tab(name) {
   requestAnimationFrame(() => { for (const d of document.querySelectorAll(`#tab-${name} .js-plotly-plot`)) Plotly.Plots.resize(d); });
 }
 
+// set override values in the Tune form (a search's best settings): the form shows them, the
+// next run uses them
+function applyOverrides(values) {
+  const merged = { ...state.overrides, ...values };
+  const shown = clone(state.base);
+  for (const [path, value] of Object.entries(merged)) setPath(shown, path, clone(value));
+  state.form = new ProblemForm($("form"), state.schema, shown, onFieldChange);
+  state.overrides = merged;
+  buttons();
+  fire("problem");
+  expose();
+  tab("tune");
+  setStatus(`applied ${Object.keys(values).length} setting${Object.keys(values).length === 1 ? "" : "s"}: ${Object.entries(values).map(([p, v]) => `${p} = ${typeof v === "number" ? Number(v.toPrecision(4)) : JSON.stringify(v)}`).join(", ")}`, "idle");
+}
+
 const ctx = {
   problemRef,
+  applyOverrides,
   overrides: () => ({ ...state.overrides }),
   problem: () => state.base,
   onProblemChange: (cb) => state.listeners.problem.push(cb),

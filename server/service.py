@@ -24,6 +24,7 @@ from .config import Settings
 from .jobs import Executor, LocalExecutor
 from .store import Store
 from .streams import Hub
+from .tuning import Searches
 
 log = logging.getLogger("mpc_studio.service")
 
@@ -43,12 +44,15 @@ class RunService:
         self.latency: list[float] = []  # worker creation -> hub publish, seconds (diagnostics)
         self._analyses: set[str] = set()  # analysis jobs queued or running (their events differ)
         self._exports: dict[str, Future[bytes]] = {}  # C exports queued or running
+        self.searches = Searches(store, lambda run_id, problem: self.executor.submit(self.job(run_id, problem)))
 
     def start(self) -> None:
         # the app, its imports and the store are loaded: exempt them from the cyclic garbage
         # collector, whose full passes over them paused the supervisor and the streams
         gc.collect()
         gc.freeze()
+        # searches live in memory: one the last server left unfinished has no more members
+        self.store.close_unfilled_batches("the server restarted during the search")
         self.executor.start()
 
     def stop(self) -> None:
@@ -163,6 +167,7 @@ class RunService:
             else:  # it had already ended (e.g. interrupted meanwhile): the stored ending stands
                 run = self.store.get_run(job_id, full=True) or {}
             self.hub.publish(job_id, end_message(run))
+            self.searches.on_end(job_id, str(run.get("status") or status), run.get("metrics"))
 
     def _on_analysis_event(self, job_id: str, kind: str, payload: dict[str, Any]) -> None:
         if kind == "started":

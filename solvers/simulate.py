@@ -564,12 +564,19 @@ def metrics(traj: Trajectory, problem: ProblemBase | Mapping[str, Any] | None = 
             out["max_violation"] = worst
     # tracking
     if traj.n:
-        errs, settle = [], []
+        # total variation of each input (sum of |u_k - u_{k-1}|): how hard the actuators work
+        for j, name in enumerate(traj.names["inputs"]):
+            out[f"input_tv.{name}"] = float(np.sum(np.abs(np.diff(traj.u[:, j])))) if traj.n > 1 else 0.0
+        out["input_tv"] = float(sum(out[f"input_tv.{n}"] or 0.0 for n in traj.names["inputs"]))
+        dt = float(traj.t[1] - traj.t[0]) if traj.n > 1 else 1.0
+        errs, settle, iae = [], [], []  # type: list[float], list[float | None], list[float]
         for i, name in enumerate(traj.names["outputs"]):
             r = traj.ref[:, i]
             if not np.any(r) and (prob is None or name not in _refs(prob)):
                 continue
             y = traj.y[:, i]
+            out[f"iae.{name}"] = float(np.sum(np.abs(y - r)) * dt)
+            iae.append(float(np.sum(np.abs(y - r)) * dt))
             err_end = abs(y[-1] - r[-1])
             out[f"steady_state_error.{name}"] = float(err_end)
             errs.append(err_end)
@@ -585,10 +592,33 @@ def metrics(traj: Trajectory, problem: ProblemBase | Mapping[str, Any] | None = 
             out[f"settling_time_s.{name}"] = ts_
             settle.append(ts_)
         if errs:
+            out["iae"] = float(sum(iae))
             out["steady_state_error"] = float(max(errs))
             known = [s for s in settle if s is not None]
             out["settling_time_s"] = None if len(known) < len(settle) else float(max(known))
     return out
+
+
+#: metric families with one entry per signal (``family.<signal>``) and their signal group
+PER_SIGNAL = {"iae": "outputs", "steady_state_error": "outputs", "settling_time_s": "outputs", "input_tv": "inputs"}
+SCALAR_METRICS = (
+    "steps", "solve_time_p50_s", "solve_time_p95_s", "solve_time_max_s", "iterations_mean", "fallback_steps",
+    "unsolved_steps", "cost", "max_violation", "iae", "steady_state_error", "settling_time_s", "input_tv",
+)
+
+
+def check_metric(problem: ProblemBase, name: str) -> str | None:
+    """Why ``name`` is not a metric that runs of ``problem`` report (None if it is one)."""
+    if name in SCALAR_METRICS:
+        return None
+    family, _, signal = name.partition(".")
+    if family == "violation":
+        return None if signal.count(".") >= 1 else "violation metrics are violation.<group>.<name>"
+    if family in PER_SIGNAL and signal:
+        names = [s.name for s in (getattr(problem.model, PER_SIGNAL[family], None) or [])]  # type: ignore[attr-defined]
+        return None if signal in names else f"no {PER_SIGNAL[family][:-1]} {signal!r}; known: {', '.join(names)}"
+    families = ", ".join(f"{f}.<{g[:-1]}>" for f, g in PER_SIGNAL.items())
+    return f"unknown metric {name!r}; known: {', '.join(SCALAR_METRICS)}, {families}, violation.<group>.<name>"
 
 
 def _refs(prob) -> dict:

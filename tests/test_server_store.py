@@ -257,3 +257,25 @@ def test_backlog_messages_are_shared_and_cut_at_the_seam(store: Store) -> None:
     assert small.get(("r", 0)) is None and small.get(("r", 1)) == "ghijkl"
     small.put(("r", 2), "x" * 11)  # larger than the cache: not kept
     assert small.get(("r", 2)) is None
+
+
+def test_search_batches_grow_and_close(store: Store) -> None:
+    """A search's batch is created with its planned size, gets members added generation by
+    generation (an invalid proposal stored as failed), and is closed when cancelled or when a
+    restart left it unfilled."""
+    base = {"name": "dc_servo", "kind": "linear"}
+    bid, ids = store.create_batch(base=base, sweep={"type": "search"}, members=[(base, {})], problem_ref="dc_servo", size=5)
+    assert store.get_batch(bid)["size"] == 5 and store.get_batch(bid)["status"] == "running"
+    more = store.add_batch_members(bid, [(base, {"w": 1}, 1), ({}, {"w": -1}, 2)], "dc_servo", failed={2: "invalid: w"})
+    b = store.get_batch(bid)
+    assert [m["index"] for m in b["members"]] == [0, 1, 2] and [m["id"] for m in b["members"]] == [*ids, *more]
+    assert b["members"][2]["status"] == "failed" and b["members"][2]["error"] == "invalid: w"
+    assert b["members"][1]["overrides"] == {"w": 1}
+    other, _ = store.create_batch(base=base, sweep={"type": "search"}, members=[(base, {})], problem_ref="dc_servo", size=3)
+    full, _ = store.create_batch(base=base, sweep={"type": "grid"}, members=[(base, {})], problem_ref="dc_servo")
+    store.close_batch(bid, "cancelled")
+    b = store.get_batch(bid)
+    assert b["size"] == 3 and b["sweep"]["stopped"] == "cancelled"
+    assert store.close_unfilled_batches("restarted") == 1  # only `other` is unfilled now
+    assert store.get_batch(other)["size"] == 1 and store.get_batch(other)["sweep"]["stopped"] == "restarted"
+    assert "stopped" not in store.get_batch(full)["sweep"] and store.get_batch(bid)["sweep"]["stopped"] == "cancelled"

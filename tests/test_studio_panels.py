@@ -279,3 +279,54 @@ def test_review_of_an_unstable_design_shows_the_finding(server, guarded) -> None
     assert order == sorted(order, key=["error", "warning", "info"].index) and len(order) == len(res["findings"])
     verdict = page.locator("#an-review-verdict")
     assert verdict.get_attribute("data-ok") == "false" and "1 error" in verdict.inner_text()
+
+
+def test_search_shows_its_evidence_and_applies_the_best(server, guarded) -> None:
+    page = open_studio(guarded, server)
+    tab(page, "batches")
+    page.select_option("#batch-mode", "search")
+    assert page.is_visible("#objective-metric") and page.is_visible("#search-trials")
+    row = "#batch-rows .sweep-row:first-child"
+    page.fill(f"{row} input.path", "controller.weights.input_rates.0")
+    page.fill(f"{row} input.low", "0.01")
+    page.fill(f"{row} input.high", "10")
+    page.check(f"{row} input.log")
+    page.fill("#search-trials", "6")
+    page.fill("#search-seed", "2")
+    page.fill("#objective-metric", "nope")
+    page.click("#batch-launch")  # an unknown metric: the server's message under the objective
+    page.wait_for_selector("#objective-error:not(:empty)")
+    assert "unknown metric 'nope'" in page.inner_text("#objective-error")
+    page.fill("#objective-metric", "iae.thetaL_out")
+    page.click("#objective-add")
+    page.fill("#objective-constraints .constraint-row:last-child input.path", "input_tv")
+    page.fill("#objective-constraints .constraint-row:last-child input.num", "500")
+    assert page.inner_text("#batch-count") == "7 members"
+    page.click("#batch-launch")
+    page.wait_for_function("document.querySelector('#search-summary') && document.querySelector('#search-summary').textContent.includes('6/6 trials')", timeout=120_000)
+    batch = wait_batch(server.url, page.get_attribute("#batches", "data-batch"))
+    sr = batch["search"]
+    assert batch["sweep"]["objective"] == {"metric": "iae.thetaL_out", "constraints": [{"metric": "input_tv", "max": 500.0, "min": None}]}
+    assert batch["sweep"]["seed"] == 2 and batch["sweep"]["log"] == ["controller.weights.input_rates.0"]
+    # what the page shows is the API's evidence
+    shown = page.eval_on_selector_all("#search-evidence tbody tr", "trs => trs.map(tr => [Number(tr.dataset.trial), tr.dataset.id, tr.classList.contains('best')])")
+    assert [(r["trial"], r["id"]) for r in sr["rows"]] == [(t, i) for t, i, _ in shown]
+    assert [t for t, _, b in shown if b] == [sr["best"]["trial"]]
+    assert float(page.get_attribute("#search-summary", "data-best")) == sr["best"]["objective"]
+    assert float(page.get_attribute("#search-summary", "data-baseline")) == sr["baseline"]["value"]
+    n_points = page.evaluate("document.querySelector('#search-convergence').data.slice(0, 2).reduce((a, t) => a + t.x.length, 0)")
+    assert n_points == sum(r["objective"] is not None for r in sr["rows"])
+    # apply the best trial's weight: the Tune form shows it and the next run uses it
+    page.click("#search-apply")
+    page.wait_for_selector("#tab-tune", state="visible")
+    w = sr["best"]["settings"]["controller.weights.input_rates.0"]
+    shown_w = float(page.input_value("input.weight-value[data-path='controller.weights.input_rates.0']"))
+    assert shown_w == pytest.approx(w, rel=1e-3)
+    assert page.evaluate("window.studio.overrides") == {"controller.weights.input_rates.0": w}
+    before = page.evaluate("window.studio && window.studio.run")
+    page.click("#run")
+    page.wait_for_function(f"window.studio && window.studio.run && window.studio.run !== {before!r} && window.studio.status === 'succeeded'".replace("None", "null"), timeout=60_000)
+    run_id = page.evaluate("window.studio.run")
+    run = httpx.get(f"{server.url}/api/runs/{run_id}", timeout=30).json()
+    assert run["problem"]["controller"]["weights"]["input_rates"] == [pytest.approx(w, rel=1e-12)]
+    assert run["metrics"]["iae.thetaL_out"] == pytest.approx(sr["best"]["objective"], rel=1e-9)

@@ -15,7 +15,7 @@ from fastapi import APIRouter, Query, Response
 from solvers import ProblemError
 
 from .common import NotFound, ServiceDep, SettingsDep, problem_json, resolve_problem
-from .schemas import BatchCreated, BatchRequest, ErrorBody, GridSweep, ListSweep, RandomSweep
+from .schemas import BatchCreated, BatchRequest, ErrorBody, GridSweep, ListSweep, RandomSweep, SearchSweep
 
 router = APIRouter(tags=["batches"])
 
@@ -65,6 +65,8 @@ def _too_many(n: int, limit: int) -> str:
 def create_batch(body: BatchRequest, service: ServiceDep, settings: SettingsDep) -> BatchCreated:
     """Validate every member, then queue them all; a member's error names its index."""
     base, ref = resolve_problem(body.problem, body.overrides, settings)
+    if isinstance(body.sweep, SearchSweep) or body.objective is not None:
+        return _create_search(body, base, ref, service, settings)
     sets = member_overrides(body.sweep, settings.max_batch_runs)
     if not sets:
         raise ProblemError("the sweep has no members", "sweep")
@@ -80,6 +82,104 @@ def create_batch(body: BatchRequest, service: ServiceDep, settings: SettingsDep)
         members.append((problem_json(problem), {**body.overrides, **o}))
     batch_id, ids = service.create_batch(base_json, ref, body.sweep.model_dump(), members)
     return BatchCreated(id=batch_id, runs=ids)
+
+
+def _create_search(body: BatchRequest, base: Any, ref: str, service: Any, settings: Any) -> BatchCreated:
+    """A tuning search (solvers.tuning): checked up front, then driven by the service."""
+    from solvers.simulate import check_metric
+    from solvers.tuning import Param, Search, objective_from_dict
+
+    sweep, objective = body.sweep, body.objective
+    if objective is None:
+        raise ProblemError("a search sweep needs an objective (the metric to minimize)", "objective")
+    if not isinstance(sweep, SearchSweep):
+        raise ProblemError("an objective needs a sweep of type 'search'", "sweep.type")
+    issues = []
+    why = check_metric(base, objective.metric)
+    if why:
+        issues.append(("objective.metric", why))
+    for i, c in enumerate(objective.constraints):
+        why = check_metric(base, c.metric)
+        if why:
+            issues.append((f"objective.constraints.{i}.metric", why))
+        if c.max is None and c.min is None:
+            issues.append((f"objective.constraints.{i}", "needs max or min"))
+        elif c.max is not None and c.min is not None and c.min > c.max:
+            issues.append((f"objective.constraints.{i}", f"min ({c.min:g}) is greater than max ({c.max:g})"))
+    if not sweep.ranges:
+        issues.append(("sweep.ranges", "needs at least one searched setting"))
+    for key in ("log", "integer"):
+        for p in getattr(sweep, key):
+            if p not in sweep.ranges:
+                issues.append((f"sweep.{key}", f"{p!r} has no range"))
+    planned = sweep.trials + (1 if sweep.baseline else 0)
+    if planned > settings.max_batch_runs:
+        issues.append(("sweep.trials", _too_many(planned, settings.max_batch_runs)))
+    if issues:
+        raise ProblemError(issues)
+    params = [Param(p, lo, hi, log=p in sweep.log, integer=p in sweep.integer) for p, (lo, hi) in sweep.ranges.items()]
+    for prm in params:
+        prm.check(f"sweep.ranges.{prm.path}")
+    base_json = problem_json(base)
+    for prm in params:  # each range's ends must make valid problems (the rest as given)
+        ends = {int(math.ceil(prm.low)), int(math.floor(prm.high))} if prm.integer else {prm.low, prm.high}
+        for value in sorted(ends):
+            try:
+                resolve_problem(base_json, {prm.path: value}, settings)
+            except ProblemError as err:
+                msg = "; ".join(f"{p}: {m}" if p and p != prm.path else m for p, m in err.issues)
+                raise ProblemError(f"at {value:g}: {msg}", f"sweep.ranges.{prm.path}") from None
+    search = Search(
+        params,
+        objective_from_dict(objective.model_dump()),
+        trials=sweep.trials,
+        method=sweep.method,
+        seed=sweep.seed,
+        parallel=sweep.parallel or settings.workers,
+        startup=sweep.startup,
+    )
+
+    def make_member(o: dict[str, Any]) -> tuple[dict[str, Any], dict[str, Any]]:
+        problem, _ = resolve_problem(base_json, o, settings)
+        return problem_json(problem), {**body.overrides, **o}
+
+    record = {**sweep.model_dump(), "parallel": search.parallel, "objective": objective.model_dump()}
+    batch_id, ids = service.searches.create(base_json, ref, record, search, make_member, sweep.baseline)
+    return BatchCreated(id=batch_id, runs=ids)
+
+
+def search_report(batch: dict[str, Any]) -> dict[str, Any]:
+    """The evidence of a search batch: every trial with its settings, objective, constraint
+    metrics and feasibility; the best trial; the baseline for comparison."""
+    from solvers.tuning import evidence, objective_from_dict
+
+    sweep = batch["sweep"]
+    objective = objective_from_dict(sweep["objective"])
+    members = batch["members"]
+    baseline = None
+    if sweep.get("baseline", True) and members and members[0]["index"] == 0:
+        b = members[0]
+        ev = objective.evaluate(b["metrics"] if b["status"] == "succeeded" else None)
+        baseline = {"id": b["id"], "status": b["status"], **ev}
+        members = members[1:]
+    trials = [(m["overrides"], m["metrics"], m["status"]) for m in members]
+    out = evidence(objective, trials)
+    for row, m in zip(out["rows"], members, strict=True):
+        row["id"] = m["id"]
+        row["settings"] = {p: m["overrides"].get(p) for p in sweep["ranges"]}
+        if m["status"] != "succeeded" and m.get("error"):
+            row["reason"] = m["error"][:300]
+    return {
+        "objective": sweep["objective"],
+        "method": sweep["method"],
+        "seed": sweep["seed"],
+        "parallel": sweep.get("parallel"),
+        "trials": sweep["trials"],
+        "done": sum(r["status"] not in ("queued", "running") for r in out["rows"]),
+        "stopped": sweep.get("stopped"),
+        "baseline": baseline,
+        **out,
+    }
 
 
 def _table(batch: dict[str, Any]) -> tuple[list[str], list[dict[str, Any]]]:
@@ -111,6 +211,8 @@ def get_batch(batch_id: str, service: ServiceDep, format: Annotated[Literal["jso
         for row in rows:
             w.writerow({k: ("" if v is None else (v if not isinstance(v, list | dict) else json.dumps(v))) for k, v in row.items()})
         return Response(buf.getvalue(), media_type="text/csv")
+    if batch["sweep"].get("type") == "search":
+        batch["search"] = search_report(batch)
     batch["runs"] = [m["id"] for m in batch["members"]]
     batch["table"] = {"columns": columns, "rows": rows}
     return batch
@@ -121,5 +223,6 @@ def cancel_batch(batch_id: str, service: ServiceDep) -> dict[str, Any]:
     batch = service.store.get_batch(batch_id)
     if batch is None:
         raise NotFound(f"no batch {batch_id!r}")
+    service.searches.cancel(batch_id)  # a search proposes no more members
     cancelled = [m["id"] for m in batch["members"] if m["status"] in ("queued", "running") and service.cancel(m["id"])]
     return {"id": batch_id, "cancelling": cancelled}

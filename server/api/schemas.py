@@ -63,11 +63,44 @@ class RandomSweep(BaseModel):
     log: list[str] = Field(default_factory=list, description="Paths sampled log-uniformly (low, high > 0).")
 
 
+class SearchSweep(BaseModel):
+    """A tuning search: the members are proposed one generation at a time by a seeded
+    optimizer (solvers.tuning) from the metrics of the members before them."""
+
+    model_config = ConfigDict(extra="forbid")
+    type: Literal["search"] = "search"
+    ranges: dict[str, tuple[float, float]] = Field(description="{path: [low, high]} of the searched settings.")
+    log: list[str] = Field(default_factory=list, description="Paths searched on a log scale (low > 0).")
+    integer: list[str] = Field(default_factory=list, description="Paths that take integers (horizons).")
+    trials: int = Field(gt=0, le=10_000, description="Runs the search may make (the baseline not counted).")
+    method: Literal["tpe", "random"] = Field("tpe", description="Optuna's TPE (random start, then model-based) or random search.")
+    seed: int = Field(0, ge=0, le=2**32 - 1)
+    parallel: int | None = Field(
+        None, gt=0, le=256, description="Trials per generation (default: the server's workers); same seed and parallel, same proposals."
+    )
+    startup: int | None = Field(None, ge=1, le=10_000, description="TPE's random trials before the model is used.")
+    baseline: bool = Field(True, description="Also run the problem as given (member 0), for comparison.")
+
+
+class ObjectiveConstraint(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    metric: str = Field(max_length=200)
+    max: float | None = Field(None, allow_inf_nan=False)
+    min: float | None = Field(None, allow_inf_nan=False)
+
+
+class Objective(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    metric: str = Field(max_length=200, description="The run metric to minimize (GET /runs/{id} metrics), e.g. iae or settling_time_s.")
+    constraints: list[ObjectiveConstraint] = Field(default_factory=list, max_length=50)
+
+
 class BatchRequest(BaseModel):
     model_config = ConfigDict(extra="forbid")
     problem: ProblemRef
     overrides: dict[str, Any] = Field(default_factory=dict, description="Applied to every member first.")
-    sweep: GridSweep | ListSweep | RandomSweep = Field(discriminator="type")
+    sweep: GridSweep | ListSweep | RandomSweep | SearchSweep = Field(discriminator="type")
+    objective: Objective | None = Field(None, description="With a search sweep: the metric to minimize and bounds on others.")
 
 
 class BatchCreated(BaseModel):

@@ -450,12 +450,15 @@ class Store:
         sweep: dict[str, Any],
         members: list[tuple[dict[str, Any], dict[str, Any]]],
         problem_ref: str,
+        size: int | None = None,
     ) -> tuple[str, list[str]]:
-        """A batch and its member runs, in one transaction: members are (problem, overrides)."""
+        """A batch and its member runs, in one transaction: members are (problem, overrides).
+        ``size`` is the planned member count when more are added later (a search)."""
         batch_id = uuid.uuid4().hex
         ids: list[str] = []
+        planned = len(members) if size is None else max(size, len(members))
         with self.Session.begin() as s:
-            s.add(Batch(id=batch_id, problem_name=str(base.get("name", "")), base=base, sweep=sweep, size=len(members)))
+            s.add(Batch(id=batch_id, problem_name=str(base.get("name", "")), base=base, sweep=sweep, size=planned))
             s.flush()
             for i, (problem, overrides) in enumerate(members):
                 ids.append(
@@ -469,6 +472,54 @@ class Store:
                     )
                 )
         return batch_id, ids
+
+    def add_batch_members(
+        self,
+        batch_id: str,
+        members: list[tuple[dict[str, Any], dict[str, Any], int]],
+        problem_ref: str,
+        failed: dict[int, str] | None = None,
+    ) -> list[str]:
+        """More member runs of a batch, (problem, overrides, index) each, in one transaction;
+        ``failed`` {index: error} are members that end at once as failed (settings a search
+        proposed that do not make a valid problem)."""
+        ids = []
+        failed = failed or {}
+        with self.Session.begin() as s:
+            for problem, overrides, index in members:
+                run_id = self.create_run(
+                    problem=problem, problem_ref=problem_ref, overrides=overrides, batch_id=batch_id, batch_index=index, session=s
+                )
+                ids.append(run_id)
+                if index in failed:
+                    s.flush()
+                    s.execute(
+                        update(Run).where(Run.id == run_id).values(status="failed", error=failed[index], finished_at=_now())
+                    )
+        return ids
+
+    def close_batch(self, batch_id: str, note: str) -> None:
+        """No more members: the batch's size becomes its member count, and its sweep records
+        why (``sweep.stopped``)."""
+        with self.Session.begin() as s:
+            b = s.get(Batch, batch_id)
+            if b is None:
+                return
+            n = s.scalar(select(func.count()).select_from(Run).where(Run.batch_id == batch_id)) or 0
+            if n < b.size:
+                b.size = int(n)
+                b.sweep = {**b.sweep, "stopped": note}
+
+    def close_unfilled_batches(self, note: str) -> int:
+        """Close every batch with fewer members than planned (searches a restart stopped)."""
+        with self.Session() as s:
+            counts = dict(
+                s.execute(select(Run.batch_id, func.count()).where(Run.batch_id.is_not(None)).group_by(Run.batch_id)).all()
+            )
+            unfilled = [bid for bid, size in s.execute(select(Batch.id, Batch.size)).all() if counts.get(bid, 0) < size]
+        for batch_id in unfilled:
+            self.close_batch(batch_id, note)
+        return len(unfilled)
 
     def get_batch(self, batch_id: str) -> dict[str, Any] | None:
         with self.Session() as s:
