@@ -18,6 +18,7 @@ from fastapi import Depends, FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import FileResponse, JSONResponse, RedirectResponse
 from fastapi.staticfiles import StaticFiles
+from sqlalchemy.exc import OperationalError
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
@@ -28,7 +29,7 @@ from .api.auth import TokenAuth, require_token
 from .api.schemas import STREAM_MESSAGES
 from .config import Settings
 from .service import RunService
-from .store import Store
+from .store import FULL_MESSAGE, Store, is_store_full
 from .streams import Hub
 from .views.viewer import Viewer
 
@@ -188,6 +189,14 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     async def http_error(_: Request, exc: StarletteHTTPException) -> JSONResponse:
         kind = {401: "unauthorized", 404: "not_found", 405: "method_not_allowed", 409: "conflict"}.get(exc.status_code, "error")
         return JSONResponse({"error": kind, "detail": [{"path": "", "message": str(exc.detail)}]}, status_code=exc.status_code, headers=getattr(exc, "headers", None))
+
+    @app.exception_handler(OperationalError)
+    async def store_error(_: Request, exc: OperationalError) -> JSONResponse:
+        """The database refused: full (507, nothing was created) or unreachable (503)."""
+        if is_store_full(exc):
+            return JSONResponse({"error": "store_full", "detail": [{"path": "", "message": FULL_MESSAGE}]}, status_code=507)
+        log.error("store error: %s", exc)
+        return JSONResponse({"error": "store_unavailable", "detail": [{"path": "", "message": f"the store is unavailable: {exc.orig}"}]}, status_code=503)
 
     @app.exception_handler(Exception)
     async def internal_error(_: Request, exc: Exception) -> JSONResponse:

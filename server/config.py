@@ -45,6 +45,9 @@ class Settings(BaseSettings):
     cors_origins: str = Field("", description="Comma-separated origins; empty: CORS off.")
     chunk_interval_s: float = Field(0.02, gt=0, description="Workers send samples at least this often.")
     chunk_samples: int = Field(100, ge=1, description="... or every this many samples.")
+    sqlite_max_pages: int = Field(
+        0, ge=0, description="A size limit of the SQLite store in pages (PRAGMA max_page_count, 4 KiB pages); 0: none."
+    )
 
     @model_validator(mode="after")
     def _token_for_remote(self) -> Settings:
@@ -55,5 +58,9 @@ class Settings(BaseSettings):
     @property
     def db_url(self) -> str:
         if self.database_url:
-            return self.database_url
-        return f"sqlite:///{(self.data_dir / 'mpc_studio.db').resolve()}"
+            url = self.database_url
+        else:
+            url = f"sqlite:///{(self.data_dir / 'mpc_studio.db').resolve()}"
+        if self.sqlite_max_pages and url.startswith("sqlite"):  # read by Store (workers open the same URL)
+            url += ("&" if "?" in url else "?") + f"max_page_count={self.sqlite_max_pages}"
+        return url

@@ -22,7 +22,7 @@ from typing import Any
 
 from .config import Settings
 from .jobs import Executor, LocalExecutor
-from .store import Store
+from .store import FULL_MESSAGE, Store, is_store_full
 from .streams import Hub
 from .tuning import Searches
 
@@ -162,12 +162,23 @@ class RunService:
                 "metrics": payload.get("metrics"),
                 "x_final": payload.get("x_final"),
             }
-            if payload.get("stored") or self.store.finish_run(job_id, status, **fields):
+            if payload.get("stored") or self._finish(job_id, status, fields):
                 run = {"status": status, **fields}  # what was just stored: no read back
             else:  # it had already ended (e.g. interrupted meanwhile): the stored ending stands
                 run = self.store.get_run(job_id, full=True) or {}
             self.hub.publish(job_id, end_message(run))
             self.searches.on_end(job_id, str(run.get("status") or status), run.get("metrics"))
+
+    def _finish(self, job_id: str, status: str, fields: dict[str, Any]) -> bool:
+        """Store a run's ending; on a full store, the ending alone (status and a short error,
+        an in-place update that needs no new page) so that no run stays running."""
+        try:
+            return bool(self.store.finish_run(job_id, status, **fields))
+        except Exception as err:
+            if not is_store_full(err):
+                raise
+            fields.update(error=((fields.get("error") or "") or FULL_MESSAGE)[:300], metrics=None, x_final=None)
+            return bool(self.store.finish_run(job_id, status, error=fields["error"]))
 
     def _on_analysis_event(self, job_id: str, kind: str, payload: dict[str, Any]) -> None:
         if kind == "started":

@@ -44,6 +44,7 @@ def worker_main(conn: Connection) -> None:
     import server.store  # noqa: F401  (import the store and the numerics before saying ready)
     import solvers  # noqa: F401
 
+    _load_plugins(os.environ.get("MPC_STUDIO_WORKER_PLUGINS", ""))
     _versions()  # cached: read the package metadata once per worker, not per run
     # what the imports made lives as long as the process: keep it out of the cyclic garbage
     # collector, whose full passes over it (65 ms each) stalled the stream every few chunks
@@ -61,6 +62,26 @@ def worker_main(conn: Connection) -> None:
             _run_job(conn, msg[1])
 
 
+#: how a worker makes a run's controller; worker plugins may wrap it
+_DESIGN: list[Any] = []
+
+
+def _load_plugins(names: str) -> None:
+    """Worker plugins (MPC_STUDIO_WORKER_PLUGINS, comma-separated module names, set by the
+    operator, never by a request): each module's ``wrap_design(design)`` returns the function
+    that makes run controllers. The fault tests load tests/plugins/fault_plugin.py this way
+    (a solver that hangs or segfaults); the package ships no plugin."""
+    import importlib
+
+    from solvers import design
+
+    _DESIGN[:] = [design]
+    for name in filter(None, (n.strip() for n in names.split(","))):
+        module = importlib.import_module(name)
+        _DESIGN[0] = module.wrap_design(_DESIGN[0])
+        sys.stderr.write(f"mpc-studio worker {os.getpid()}: plugin {name} loaded\n")
+
+
 @functools.cache
 def _versions() -> dict[str, str]:
     from server.versions import versions
@@ -69,8 +90,11 @@ def _versions() -> dict[str, str]:
 
 
 def _error_text(err: Exception) -> str:
+    from server.store import FULL_MESSAGE, is_store_full
     from solvers import ProblemError
 
+    if is_store_full(err):  # the samples stored before stay; say so without a traceback
+        return f"{FULL_MESSAGE}: the run stopped; the samples stored before are kept"
     text = str(err) if isinstance(err, ProblemError) else f"{type(err).__name__}: {err}"
     tb = "" if isinstance(err, ProblemError) else "\n" + "".join(traceback.format_exc(limit=6))
     return (text + tb)[:4000]
@@ -205,7 +229,7 @@ def _run_closed_loop(conn: Connection, job: dict[str, Any], report: _Report) -> 
     interval = float(job.get("chunk_interval_s", 0.02))
     max_chunk = int(job.get("chunk_samples", 100))
     problem = load_problem(job["problem"])
-    ctrl = design(problem)
+    ctrl = (_DESIGN[0] if _DESIGN else design)(problem)
     loop = iter_closed_loop(problem, controller=ctrl)
     info = {
         "names": loop.names,

@@ -187,11 +187,30 @@ def _run_dict(r: Run, full: bool = True) -> dict[str, Any]:
     return out
 
 
+FULL_MESSAGE = "the store is full (free disk space, or raise MPC_STUDIO_SQLITE_MAX_PAGES)"
+
+
+def is_store_full(err: BaseException) -> bool:
+    """True for the database's "no space" errors: SQLite's SQLITE_FULL (also from PRAGMA
+    max_page_count), PostgreSQL's disk_full (SQLSTATE 53100)."""
+    orig = getattr(err, "orig", err)
+    if getattr(orig, "sqlstate", None) == "53100":
+        return True
+    return "database or disk is full" in str(orig)
+
+
 class Store:
     """Runs, batches and samples. ``Store(url)`` migrates the schema on start."""
 
     def __init__(self, url: str) -> None:
         kwargs: dict[str, Any] = {"future": True}
+        max_pages = 0
+        if url.startswith("sqlite") and "max_page_count=" in url:
+            # a size limit of the SQLite file (MPC_STUDIO_SQLITE_MAX_PAGES), set on every connection
+            base, _, query = url.partition("?")
+            params = dict(p.split("=", 1) for p in query.split("&") if "=" in p)
+            max_pages = int(params.pop("max_page_count"))
+            url = base + ("?" + "&".join(f"{k}={v}" for k, v in params.items()) if params else "")
         if url.startswith("sqlite"):
             kwargs["connect_args"] = {"check_same_thread": False, "timeout": 30}
         self.engine = create_engine(url, **kwargs)
@@ -203,6 +222,8 @@ class Store:
                 cur.execute("PRAGMA journal_mode=WAL")
                 cur.execute("PRAGMA synchronous=NORMAL")
                 cur.execute("PRAGMA foreign_keys=ON")
+                if max_pages:
+                    cur.execute(f"PRAGMA max_page_count={max_pages:d}")
                 cur.close()
 
         self.Session = sessionmaker(self.engine, expire_on_commit=False)
