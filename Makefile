@@ -5,7 +5,7 @@ PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 EXTRAS ?= test,bench
 
-.PHONY: serve test bench lint venv clean browser postgres ctools
+.PHONY: serve test soak bench lint venv clean browser postgres ctools
 
 $(STAMP): pyproject.toml constraints.txt
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -36,6 +36,11 @@ test: $(STAMP) browser postgres ctools
 	$(VENV)/bin/ruff check solvers server problems tests benchmarks
 	$(VENV)/bin/mypy solvers server
 	$(PY) -m pytest --durations=15 $(PYTEST_ARGS)
+
+# The long hardening runs (docs/reliability.md): 200 runs by 10 clients with 50 subscribers,
+# the fault tests, and schemathesis with at least 2 000 requests; figures in out/soak.json.
+soak: $(STAMP) browser postgres ctools
+	MPC_SOAK=1 $(PY) -m pytest -s --durations=10 tests/test_hardening.py tests/test_server_fuzz.py tests/test_expr.py
 
 bench: $(STAMP)
 	$(PY) benchmarks/linear_step.py

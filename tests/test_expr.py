@@ -4,6 +4,7 @@ same in CasADi and numpy; printing parses back to the same tree."""
 from __future__ import annotations
 
 import math
+import os
 import warnings
 
 import casadi as ca
@@ -494,8 +495,9 @@ def _all_subtrees_finite(tree: Node, env: dict) -> np.ndarray:
     return ok
 
 
-# derandomized so that CI is reproducible; explore with a larger max_examples locally
-@settings(max_examples=300, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow])
+# derandomized so that CI is reproducible; `make soak` (MPC_SOAK=1) explores 5 000 cases each
+FUZZ = 5000 if os.environ.get("MPC_SOAK") == "1" else 300
+@settings(max_examples=FUZZ, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow])
 @given(tree=trees, seed=st.integers(0, 2**32 - 1))
 def test_random_trees_round_trip_and_agree(tree, seed):
     text = to_text(tree)
@@ -526,7 +528,7 @@ def test_random_trees_round_trip_and_agree(tree, seed):
 PYISH = st.text(alphabet="xyt()+-*/^%<>=!., 0123456789eij_[]{}:;'\"\\abcdfgsnlopqrw\n", max_size=80)
 
 
-@settings(max_examples=300, deadline=None)
+@settings(max_examples=FUZZ, deadline=None)
 @given(text=st.one_of(PYISH, st.text(max_size=60)))
 def test_arbitrary_text_gives_a_tree_or_a_problem_error(text):
     try:

@@ -112,3 +112,66 @@ def test_token_run_and_stream(token_server) -> None:
     with connect(f"{token_server.ws_url}/api/runs/{run_id}/stream", additional_headers=GOOD) as ws:
         first = json.loads(ws.recv(timeout=10))
         assert first["type"] == "samples" and first["samples"][0]["k"] == 0
+
+
+def _all_routes() -> list[tuple[str, str, bool]]:
+    """(method, path with ids filled in, is_websocket) of every /api route: the HTTP ones from
+    the app's own OpenAPI document, the WebSocket ones from the API routers, so that a route
+    added later is covered without editing a list here."""
+    import importlib
+    import pkgutil
+    import re
+
+    from fastapi.routing import APIWebSocketRoute
+
+    from server import api
+    from server.app import create_app
+
+    doc = create_app(Settings(host="127.0.0.1", token="")).openapi()
+    out = []
+    for path, ops in doc["paths"].items():
+        if path.startswith("/api"):
+            out += [(m.upper(), re.sub(r"\{[^}]+\}", "x", path), False) for m in ops if m in ("get", "post", "put", "patch", "delete")]
+    for info in pkgutil.iter_modules(api.__path__):  # every router module of server.api
+        router = getattr(importlib.import_module(f"server.api.{info.name}"), "router", None)
+        for route in router.routes if router is not None else []:
+            if isinstance(route, APIWebSocketRoute):
+                out.append(("WS", "/api" + re.sub(r"\{[^}]+\}", "x", route.path), True))
+    return out
+
+
+def test_the_token_covers_every_route_including_downloads_and_websockets(token_server) -> None:
+    routes = _all_routes()
+    assert any(ws for _, _, ws in routes) and any("recording" in p or "export" in p for _, p, _ in routes)
+    for method, path, ws in routes:
+        if ws:
+            for query in ("", "?token=wrong"):
+                with connect(f"{token_server.ws_url}{path}{query}") as conn:
+                    with pytest.raises(ConnectionClosed) as closed:
+                        conn.recv(timeout=10)
+                    assert closed.value.rcvd is not None and closed.value.rcvd.code == 4401, (path, query)
+            continue
+        for headers, params in (({}, {}), ({"Authorization": "Bearer wrong"}, {}), ({}, {"token": "wrong"})):
+            r = httpx.request(method, f"{token_server.url}{path}", headers=headers, params=params, json={} if method in ("POST", "PUT", "PATCH") else None)
+            assert r.status_code == 401, (method, path, headers, params, r.status_code)
+        r = httpx.request(method, f"{token_server.url}{path}", headers=GOOD, json={} if method in ("POST", "PUT", "PATCH") else None)
+        assert r.status_code != 401 and r.status_code < 500, (method, path, r.status_code, r.text[:200])
+    print(f"{len(routes)} routes checked")
+
+
+@pytest.mark.parametrize("hostile", ["../../../../etc/passwd", "/etc/passwd", "..%2F..%2Fetc%2Fpasswd", "file:///etc/passwd", "dc_servo/../../etc/passwd"])
+def test_no_route_reads_a_path_taken_from_the_request(token_server, hostile: str) -> None:
+    """Every id and problem reference that looks like a file path is refused or not found; no
+    response carries a file's contents."""
+    seen = 0
+    for method, path, ws in _all_routes():
+        if ws or "x" not in path.split("/"):
+            continue
+        r = httpx.request(method, f"{token_server.url}{path.replace('/x', '/' + hostile, 1)}", headers=GOOD, json={} if method in ("POST", "PUT", "PATCH") else None)
+        assert r.status_code in (404, 405, 422, 409), (method, path, r.status_code)
+        assert "root:" not in r.text
+        seen += 1
+    for body in ({"problem": hostile}, {"problem": "dc_servo", "overrides": {"simulation.x0": hostile}}):
+        r = httpx.post(f"{token_server.url}/api/runs", json=body, headers=GOOD)
+        assert r.status_code == 422 and "root:" not in r.text
+    assert seen >= 5

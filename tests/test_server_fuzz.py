@@ -5,10 +5,14 @@ has its own tests)."""
 
 from __future__ import annotations
 
+import os
+
 import schemathesis
 from hypothesis import HealthCheck, Phase, settings
 
-EXAMPLES_PER_OPERATION = 30  # plus schemathesis' coverage cases: about 800 requests
+SOAK = os.environ.get("MPC_SOAK") == "1"  # `make soak`: the long version
+EXAMPLES_PER_OPERATION = 100 if SOAK else 30  # plus schemathesis' coverage cases: about 2 500 or 800 requests
+MIN_REQUESTS = 2000 if SOAK else 300
 
 
 def _openapi() -> dict:
@@ -84,6 +88,15 @@ def test_enough_requests_were_made() -> None:
     statuses = Counter(code for _, _, code in SEEN)
     operations = {(m, p) for m, p, _ in SEEN}
     print(f"schemathesis: {len(SEEN)} requests on {len(operations)} operations, statuses {dict(sorted(statuses.items()))}")
-    assert len(SEEN) >= 300
+    assert len(SEEN) >= MIN_REQUESTS
+    five = [s for s in SEEN if s[2] >= 500]
+    assert not five, five[:5]
+    record_fuzz(len(SEEN), len(operations), dict(sorted(statuses.items())))
     assert len(operations) == len([op for path in OPENAPI["paths"].values() for op in path])
     assert any(200 <= c < 300 for c in statuses) and any(400 <= c < 500 for c in statuses)
+
+
+def record_fuzz(n: int, ops: int, statuses: dict[int, int]) -> None:
+    from test_hardening import record
+
+    record("schemathesis", {"requests": n, "operations": ops, "statuses": {str(k): v for k, v in statuses.items()}, "server_errors": 0})
