@@ -89,7 +89,8 @@ def test_closed_loop_example_damps_like_python(bundle: tuple[Path, object]) -> N
 def test_cmake_build(bundle: tuple[Path, object], tmp_path: Path) -> None:
     root, _ = bundle
     build = tmp_path / "build"
-    r = subprocess.run(["cmake", "-S", str(root), "-B", str(build)], capture_output=True, text=True, timeout=120)
+    # Debug (-O0): the CMake project is checked; the make build of the fixture keeps -O2
+    r = subprocess.run(["cmake", "-S", str(root), "-B", str(build), "-DCMAKE_BUILD_TYPE=Debug"], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stdout + r.stderr
     r = subprocess.run(["cmake", "--build", str(build)], capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stdout + r.stderr

@@ -84,7 +84,9 @@ def test_quadrotor_rti_builds_with_cmake(quadrotor_bundle, tmp_path: Path) -> No
     bundle, root = quadrotor_bundle
     src = tmp_path / "b"
     shutil.copytree(root, src, ignore=shutil.ignore_patterns("*.o", "*.a", "replay", "closed_loop"))
-    cfg = subprocess.run(["cmake", "-S", str(src), "-B", str(src / "build")], capture_output=True, text=True)
+    # Debug (-O0) compiles the 1 MB model in seconds: the CMake project is what is checked here,
+    # the make build above keeps the shipped -O2
+    cfg = subprocess.run(["cmake", "-S", str(src), "-B", str(src / "build"), "-DCMAKE_BUILD_TYPE=Debug"], capture_output=True, text=True)
     assert cfg.returncode == 0, cfg.stderr[-2000:]
     b = subprocess.run(["cmake", "--build", str(src / "build"), "-j2"], capture_output=True, text=True)
     assert b.returncode == 0, b.stdout[-3000:] + b.stderr[-3000:]
@@ -120,7 +122,7 @@ def test_active_set_and_interior_point_agree_with_active_bounds(tmp_path: Path) 
     bundle = export(p)
     runs = {}
     pdas = _write(bundle, tmp_path / "pdas")
-    for name, opt in (("pdas", "-O2"), ("ipm", "-O2 -DMPC_RTI_NO_PDAS")):
+    for name, opt in (("pdas", "-O0"), ("ipm", "-O0 -DMPC_RTI_NO_PDAS")):  # -O0 compiles fast; no times are taken
         root = pdas if name == "pdas" else tmp_path / "ipm"
         if name == "ipm":
             shutil.copytree(pdas, root)

@@ -229,9 +229,19 @@ def test_kill9_of_the_server_mid_batch_and_mid_search(make_server, tmp_path: Pat
     before = snapshot(s1.url, done_before)
     search_before = httpx.get(f"{s1.url}/api/batches/{search['id']}").json()
     assert s1.stop(signal.SIGKILL) == -signal.SIGKILL
+    def alive(pid: int) -> bool:
+        try:
+            return psutil.Process(pid).status() != psutil.STATUS_ZOMBIE
+        except psutil.NoSuchProcess:
+            return False
+
     deadline = time.monotonic() + 15
-    while any(psutil.pid_exists(p) and psutil.Process(p).status() != psutil.STATUS_ZOMBIE for p in workers) and time.monotonic() < deadline:
+    while any(alive(p) for p in workers) and time.monotonic() < deadline:
         time.sleep(0.1)
+    lingering = [p for p in workers if alive(p)]
+    for p in lingering:  # clean up before failing
+        os.kill(p, signal.SIGKILL)
+    assert workers and not lingering, f"worker processes outlived a killed server: {lingering}"
     s2 = make_server(data_dir=data)
     assert snapshot(s2.url, done_before) == before  # finished members: unchanged, trajectories too
     batch = httpx.get(f"{s2.url}/api/batches/{b['id']}").json()

@@ -1,18 +1,18 @@
 """Stopping and restarting the server on the same data directory: finished runs stay exactly as
 they were; runs that were queued or running read ``interrupted`` afterwards (SIGTERM: the
-server marks them on the way out; SIGKILL: the next start does), never ``running``."""
+server marks them on the way out), never ``running``. SIGKILL of the server, where the next
+start marks them, is in tests/test_hardening.py (mid-batch and mid-search)."""
 
 from __future__ import annotations
 
 import asyncio
 import os
 import signal
-import time
 from pathlib import Path
 from typing import Any
 
 import httpx
-from conftest import FINISHED, read_stream, stream_samples, wait_batch, wait_run
+from conftest import read_stream, stream_samples, wait_batch, wait_run
 
 LONG = {"problem": "dc_servo:sine", "overrides": {"simulation.duration": 2000.0}}  # 20000 steps
 
@@ -30,27 +30,6 @@ def snapshot(url: str, ids: list[str]) -> dict[str, Any]:
         traj = httpx.get(f"{url}/api/runs/{run_id}/trajectory", timeout=30).json()
         out[run_id] = (run, traj)
     return out
-
-
-def children(pid: int) -> list[int]:
-    kids = []
-    for entry in Path("/proc").iterdir():
-        if entry.name.isdigit():
-            try:
-                stat = (entry / "stat").read_text()
-            except OSError:
-                continue
-            if int(stat.rsplit(")", 1)[1].split()[1]) == pid:
-                kids.append(int(entry.name))
-    return kids
-
-
-def alive(pid: int) -> bool:
-    try:
-        stat = Path(f"/proc/{pid}/stat").read_text()
-    except OSError:
-        return False
-    return stat.rsplit(")", 1)[1].split()[0] != "Z"
 
 
 def test_restart_keeps_finished_runs_and_interrupts_unfinished(make_server, tmp_path: Path) -> None:
@@ -110,29 +89,6 @@ def test_restart_keeps_finished_runs_and_interrupts_unfinished(make_server, tmp_
     assert httpx.get(f"{s2.url}/api/runs/{queued}").json()["n_samples"] == 0
     assert httpx.get(f"{s2.url}/api/runs", params={"status": "running"}).json()["total"] == 0
 
-    # SIGKILL: no chance to mark anything; the next start does, and the workers do not linger
-    before2 = snapshot(s2.url, [*finished, *running, queued])
-    killed = post(s2.url, LONG)
-    wait_run(s2.url, killed, until=lambda r: r["status"] == "running" and r["n_samples"] > 100)
-    assert s2.proc is not None
-    workers = children(s2.proc.pid)
-    assert workers, "no worker processes found"
-    assert s2.stop(signal.SIGKILL) == -signal.SIGKILL
-    deadline = time.monotonic() + 15
-    while any(alive(p) for p in workers) and time.monotonic() < deadline:
-        time.sleep(0.1)
-    lingering = [p for p in workers if alive(p)]
-    for p in lingering:  # clean up before failing
-        os.kill(p, signal.SIGKILL)
-    assert not lingering, f"worker processes outlived a killed server: {lingering}"
-
-    s3 = make_server(env=env, data_dir=data)
-    run = httpx.get(f"{s3.url}/api/runs/{killed}").json()
-    assert run["status"] == "interrupted" and run["status"] in FINISHED
-    traj = httpx.get(f"{s3.url}/api/runs/{killed}/trajectory").json()
-    assert traj["k"] == list(range(run["n_samples"])) and run["n_samples"] > 100
-    assert snapshot(s3.url, [*finished, *running, queued]) == before2
-    assert httpx.get(f"{s3.url}/api/runs", params={"status": "running"}).json()["total"] == 0
     # the restarted server runs new work as usual
-    fresh = post(s3.url, {"problem": "dc_servo"})
-    assert wait_run(s3.url, fresh)["status"] == "succeeded"
+    fresh = post(s2.url, {"problem": "dc_servo"})
+    assert wait_run(s2.url, fresh)["status"] == "succeeded"

@@ -122,7 +122,7 @@ def test_retune_mid_run_restart_overlay_download(server, guarded, tmp_path) -> N
     page = g.page
     page.select_option("#variant", "sine")
     page.wait_for_function("document.querySelector(\"input[data-path='simulation.duration']\").value === '20'")  # the variant's form
-    set_field(page, "input[data-path='simulation.duration']", "600")  # 6000 steps: long enough to retune mid-run
+    set_field(page, "input[data-path='simulation.duration']", "300")  # 3000 steps: long enough to retune mid-run
     page.click("#run")
     page.wait_for_function("window.studio && window.studio.samples >= 300", timeout=60_000)
     run_id = page.evaluate("window.studio.run")
@@ -135,9 +135,9 @@ def test_retune_mid_run_restart_overlay_download(server, guarded, tmp_path) -> N
     change = run["changes"][0]
     assert change["overrides"] == {"controller.weights.input_rates": [1.0]}
     k = change["k"]
-    assert k_seen <= k < 6000
+    assert k_seen <= k < 3000
     # the change took effect in the stored trajectory: same inputs as an unchanged run before k, others after
-    ref_id = httpx.post(f"{server.url}/api/runs", json={"problem": "dc_servo:sine", "overrides": {"simulation.duration": 600.0}}, timeout=30).json()["id"]
+    ref_id = httpx.post(f"{server.url}/api/runs", json={"problem": "dc_servo:sine", "overrides": {"simulation.duration": 300.0}}, timeout=30).json()["id"]
     wait_run(server.url, ref_id, timeout=120)
     traj = httpx.get(f"{server.url}/api/runs/{run_id}/trajectory", timeout=60).json()
     ref = httpx.get(f"{server.url}/api/runs/{ref_id}/trajectory", timeout=60).json()
@@ -158,7 +158,7 @@ def test_retune_mid_run_restart_overlay_download(server, guarded, tmp_path) -> N
     path = tmp_path / "run.csv"
     dl.value.save_as(path)
     rows = list(csv.reader(io.StringIO(path.read_text())))
-    assert rows[0][:2] == ["k", "t"] and len(rows) == 6001
+    assert rows[0][:2] == ["k", "t"] and len(rows) == 3001
     assert path.read_bytes() == httpx.get(f"{server.url}/api/runs/{run_id}/trajectory?format=csv", timeout=60).content
     # restart from t = 0 as a child run: both drawn, the parent dashed
     page.click("#restart")

@@ -126,7 +126,7 @@ def test_cartpole_pose_follows_the_streamed_states_in_chromium(vserver: ServerPr
         time.sleep(0.2)
 
     # a long cartpole (swing-up, then balancing), so that it streams for several seconds
-    rid = _run(url, "cartpole", {"simulation.duration": 60.0})
+    rid = _run(url, "cartpole", {"simulation.duration": 15.0})
     wait_run(url, rid, until=lambda run: run["status"] != "queued")
     r = _put(url, {"run": rid})
     assert r.status_code == 200, r.text

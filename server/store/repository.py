@@ -34,7 +34,7 @@ from sqlalchemy import (
     update,
 )
 from sqlalchemy.engine import Engine
-from sqlalchemy.orm import DeclarativeBase, Mapped, Session, mapped_column, sessionmaker
+from sqlalchemy.orm import DeclarativeBase, Mapped, Session, load_only, mapped_column, sessionmaker
 
 from . import codec
 
@@ -154,6 +154,13 @@ def _migrate_v1(engine: Engine) -> None:
 
 #: ordered schema versions; append new ones, never edit an applied one
 MIGRATIONS: list[Callable[[Engine], None]] = [_migrate_v1]
+
+
+#: the columns of a run's summary (GET /runs): what _run_dict(full=False) reads
+SUMMARY = (
+    Run.id, Run.status, Run.problem_name, Run.problem_ref, Run.parent_id, Run.batch_id, Run.batch_index,
+    Run.created_at, Run.started_at, Run.finished_at, Run.error, Run.metrics, Run.n_samples,
+)
 
 
 def _run_dict(r: Run, full: bool = True) -> dict[str, Any]:
@@ -304,7 +311,8 @@ class Store:
         with self.Session() as s:
             total = s.scalar(select(func.count()).select_from(q.subquery())) or 0
             order = (Run.batch_index, Run.created_at) if batch_id else (Run.created_at.desc(), Run.id)
-            rows = s.scalars(q.order_by(*order).offset(offset).limit(limit)).all()
+            # the summary only: the problem, versions, info, ... columns stay in the database
+            rows = s.scalars(q.options(load_only(*SUMMARY)).order_by(*order).offset(offset).limit(limit)).all()
             return [_run_dict(r, full=False) for r in rows], int(total)
 
     def mark_started(
@@ -547,7 +555,8 @@ class Store:
             b = s.get(Batch, batch_id)
             if b is None:
                 return None
-            rows = s.scalars(select(Run).where(Run.batch_id == batch_id).order_by(Run.batch_index)).all()
+            q = select(Run).options(load_only(Run.id, Run.batch_index, Run.status, Run.overrides, Run.metrics, Run.error))
+            rows = s.scalars(q.where(Run.batch_id == batch_id).order_by(Run.batch_index)).all()
             counts: dict[str, int] = {}
             for r in rows:
                 counts[r.status] = counts.get(r.status, 0) + 1

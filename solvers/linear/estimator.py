@@ -14,8 +14,8 @@
 
 from __future__ import annotations
 
-import control
 import numpy as np
+import scipy.linalg
 
 from ..errors import ProblemError
 from ..spec import LinearProblem
@@ -88,9 +88,10 @@ class KalmanEstimator:
                 "controller.estimator.type",
             )
         try:
-            # python-control's dlqe: P is the a-priori error covariance of the steady state
-            _, P, _ = control.dlqe(Aa, np.eye(na), Ca, Qn, Rn)
-        except (np.linalg.LinAlgError, ValueError, control.ControlArgument) as err:
+            # the Riccati equation python-control's dlqe solves (dare(A', C', G Qn G', Rn) with
+            # G = I, by scipy without slycot): P is the a-priori error covariance of the steady state
+            P = scipy.linalg.solve_discrete_are(Aa.T, Ca.T, Qn, Rn)
+        except (np.linalg.LinAlgError, ValueError) as err:
             raise ProblemError(f"the Kalman filter's Riccati equation failed: {err}", "controller.estimator") from None
         self.P = P
         self.M = P @ Ca.T @ np.linalg.inv(Ca @ P @ Ca.T + Rn)  # current-form (measurement update) gain

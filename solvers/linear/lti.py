@@ -13,9 +13,8 @@ variables (every signal minus its nominal value), as the Toolbox's ss(mpcobj) is
 from __future__ import annotations
 
 import re
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-import control
 import numpy as np
 
 from ..errors import ProblemError
@@ -23,6 +22,9 @@ from ..spec import LinearProblem, problem_from_dict
 from .estimator import FullStateEstimator, KalmanEstimator, make_estimator
 from .model import build_model
 from .qp import _expressions, build_qp, make_design
+
+if TYPE_CHECKING:  # python-control takes 1.7 s to import: only where it is used
+    import control
 
 
 def unconstrained_gain(problem: LinearProblem) -> tuple[np.ndarray, dict[str, slice]]:
@@ -92,6 +94,8 @@ def as_lti(problem: LinearProblem) -> control.StateSpace:
         in_names = [f"y_{model.output_names[i]}" for i in model.measured] + r_names + md_names
         st_names = [f"xhat_{s}" for s in model.state_names] + [f"dhat_{model.output_names[i]}" for i in est.integrators]
         st_names += [f"u_prev_{s}" for s in mv_names]
+    import control
+
     return control.ss(A, B, C, D, dt=problem.controller.ts, inputs=in_names, outputs=mv_names, states=st_names)
 
 

@@ -11,8 +11,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any
 
-import control
 import numpy as np
+import scipy.linalg
 
 from ..errors import ProblemError
 from ..spec import (
@@ -113,6 +113,8 @@ def _tf_to_ss(model: LinearModel, path: str) -> tuple[np.ndarray, np.ndarray, np
                 raise ProblemError("improper transfer function (numerator degree > denominator degree)", f"{path}.num")
             if not np.any(n_ij):
                 continue
+            import control  # only for transfer-function models (python-control takes 1.7 s to import)
+
             s = control.tf2ss(control.tf(n_ij, d_ij))
             blocks.append((i, j, np.atleast_2d(s.A), np.atleast_2d(s.B), np.atleast_2d(s.C), np.atleast_2d(s.D)))
     n = sum(b[2].shape[0] for b in blocks)
@@ -194,8 +196,13 @@ def discretize(A, B, C, D, time: str, ts_model: float | None, ts: float, path: s
                 f"the discrete model is sampled at {ts_model:g} s but controller.ts is {ts:g} s", f"{path}.ts"
             )
         return A, B, C, D
-    sysd = control.ss(A, B, C, D).sample(ts, method="zoh")
-    return np.asarray(sysd.A), np.asarray(sysd.B), np.asarray(sysd.C), np.asarray(sysd.D)
+    # zero-order hold: the exponential of [[A, B], [0, 0]] ts, exactly as scipy.signal's
+    # cont2discrete (which python-control's sample calls) computes it
+    A, B = np.asarray(A, float), np.asarray(B, float)
+    n, m = A.shape[0], B.shape[1]
+    em = np.vstack((np.hstack((A, B)), np.hstack((np.zeros((m, n)), np.zeros((m, m))))))
+    ms = scipy.linalg.expm(ts * em)[:n, :]
+    return ms[:, :n], ms[:, n:], np.asarray(C, float), np.asarray(D, float)
 
 
 def augment_delays(A, B, C, D, delays: list[int]):  # noqa: N803
