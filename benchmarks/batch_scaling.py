@@ -8,7 +8,8 @@ actors) have imported the numerics. Then POST /api/batches with 200 members (inp
 swept), the wall time from the POST until the batch reads finished. The reference is
 `closed_loop` called directly in this process on the same 200 problems (CPU of one core). The
 rounds are interleaved (local-1, local-2, ray, direct, then again), and each figure is the
-median over rounds.
+median over rounds. Only the backend being measured runs: each gets a fresh server (and Ray
+a fresh head) per round, stopped before the next starts.
 
     per-run overhead = wall time x CPUs / 200 - direct time per run
     throughput ratio = 2-CPU runs per second / 1-CPU runs per second
@@ -26,6 +27,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
 import httpx
 import numpy as np
@@ -59,21 +61,23 @@ class Server:
                 raise RuntimeError(f"server did not start: see {self.dir}/server.log")
             time.sleep(0.2)
 
-    def batch(self, n: int) -> float:
+    def batch(self, n: int, timed_post: bool = False) -> Any:
+        """The wall time from the POST until the batch is finished (and the POST's own time)."""
         grid = {"controller.weights.input_rates": [[0.05 + 0.001 * i] for i in range(n)]}
         t0 = time.perf_counter()
         r = httpx.post(f"{self.url}/api/batches", json={"problem": "dc_servo", "sweep": {"type": "grid", "grid": grid}}, timeout=120)
+        post = time.perf_counter() - t0
         r.raise_for_status()
         bid = r.json()["id"]
         while True:
             b = httpx.get(f"{self.url}/api/batches/{bid}", timeout=30).json()
             if b["status"] == "finished":
                 break
-            time.sleep(0.05)
+            time.sleep(0.1)
         wall = time.perf_counter() - t0
         if b["counts"] != {"succeeded": n}:
             raise RuntimeError(f"batch not all succeeded: {b['counts']}")
-        return wall
+        return (wall, post) if timed_post else wall
 
     def stop(self) -> None:
         self.proc.terminate()
@@ -105,28 +109,35 @@ def main() -> None:
     ray_bin = str(VENV_BIN / "ray")
     ray_port = free_port()
     env = {**os.environ, "RAY_USAGE_STATS_ENABLED": "0"}
-    subprocess.run(
-        [ray_bin, "start", "--head", "--node-ip-address=127.0.0.1", f"--port={ray_port}", "--num-cpus=2", "--disable-usage-stats", "--include-dashboard=false"],
-        check=True,
-        capture_output=True,
-        env=env,
-    )
-    servers: dict[str, tuple[Server, int]] = {}
+    # one backend at a time: a server (and for Ray its cluster) that idles beside the one
+    # being measured takes CPU from it, which on 2 vCPUs hurts the 2-worker figures most
+    backends = {
+        "local, 1 worker": ({"MPC_STUDIO_WORKERS": "1"}, 1, False),
+        "local, 2 workers": ({"MPC_STUDIO_WORKERS": "2"}, 2, False),
+        "Ray, 2 CPUs": ({"MPC_STUDIO_EXECUTOR": "ray", "MPC_STUDIO_RAY_ADDRESS": f"127.0.0.1:{ray_port}"}, 2, True),
+    }
+    walls: dict[str, list[float]] = {k: [] for k in [*backends, "direct closed_loop"]}
+    posts: dict[str, list[float]] = {k: [] for k in backends}
+    head = [ray_bin, "start", "--head", "--node-ip-address=127.0.0.1", f"--port={ray_port}", "--num-cpus=2", "--disable-usage-stats", "--include-dashboard=false"]
     try:
-        servers["local, 1 worker"] = (Server({"MPC_STUDIO_WORKERS": "1"}), 1)
-        servers["local, 2 workers"] = (Server({"MPC_STUDIO_WORKERS": "2"}), 2)
-        servers["Ray, 2 CPUs"] = (Server({"MPC_STUDIO_EXECUTOR": "ray", "MPC_STUDIO_RAY_ADDRESS": f"127.0.0.1:{ray_port}"}), 2)
-        for s, _ in servers.values():
-            s.batch(4)  # warm-up: workers / actors import the numerics
-        walls: dict[str, list[float]] = {k: [] for k in [*servers, "direct closed_loop"]}
         for _ in range(args.rounds):
-            for name, (s, _) in servers.items():
-                walls[name].append(s.batch(n))
+            for name, (senv, _, ray) in backends.items():
+                if ray:
+                    subprocess.run(head, check=True, capture_output=True, env=env)
+                s = Server(senv)
+                try:
+                    s.batch(4)  # warm-up: workers / actors import the numerics
+                    wall, post = s.batch(n, timed_post=True)
+                    walls[name].append(wall)
+                    posts[name].append(post)
+                finally:
+                    s.stop()
+                    if ray:
+                        subprocess.run([ray_bin, "stop", "--force"], capture_output=True, env=env)
             walls["direct closed_loop"].append(direct(n))
     finally:
-        for s, _ in servers.values():
-            s.stop()
         subprocess.run([ray_bin, "stop", "--force"], capture_output=True, env=env)
+    servers = {k: (None, v[1]) for k, v in backends.items()}
     med = {k: float(np.median(v)) for k, v in walls.items()}
     per_run = med["direct closed_loop"] / n
     print(f"dc_servo sweep of {n} runs through POST /api/batches, median of {args.rounds} interleaved rounds")
@@ -135,6 +146,8 @@ def main() -> None:
         cpus = servers[name][1] if name in servers else 1
         over = (w * cpus / n - per_run) * 1e3 if name in servers else 0.0
         print(f"{name:22} {w:8.2f} {n / w:8.1f} {over:16.1f}   {[round(x, 2) for x in walls[name]]}")
+    for name, v in posts.items():
+        print(f"POST /api/batches ({n} members validated and queued), {name}: median {np.median(v):.2f} s")
     r_local = med["local, 1 worker"] / med["local, 2 workers"]
     r_ray = med["local, 1 worker"] / med["Ray, 2 CPUs"]
     print(f"throughput 2 workers / 1 worker (local): {r_local:.2f}x (goal >= 1.7x)")

@@ -45,6 +45,8 @@ POLL_S = 0.1
 IDLE_S = 0.02
 #: how long one outbox read waits for a first message (the supervisor's idle tick)
 TAKE_WAIT_S = 0.05
+#: how long the idle supervisor sleeps between looks when no command wakes it
+IDLE_WAIT_S = 0.5
 #: how often the pool follows the cluster's CPU count (nodes that join later)
 RESIZE_S = 5.0
 #: how long a job may wait for its actor to come up before the job timeout starts counting
@@ -170,6 +172,7 @@ class RayExecutor:
         self._status: dict[str, str] = {}
         self._finished: deque[str] = deque()
         self._stopping = threading.Event()
+        self._wake = threading.Event()  # a command arrived (the idle supervisor sleeps on it)
         self._thread = threading.Thread(target=self._loop, name="mpc-studio-ray-supervisor", daemon=True)
         # supervisor-only state
         self._pending: deque[dict[str, Any]] = deque()
@@ -187,12 +190,14 @@ class RayExecutor:
         with self._lock:
             self._status[job["id"]] = "queued"
         self._cmds.put(("submit", job))
+        self._wake.set()
 
     def cancel(self, job_id: str) -> bool:
         with self._lock:
             known = self._status.get(job_id) in ("queued", "running")
         if known:
             self._cmds.put(("cancel", job_id))
+            self._wake.set()
         return known
 
     def update(self, job_id: str, overrides: dict[str, Any]) -> bool:
@@ -200,6 +205,7 @@ class RayExecutor:
             running = self._status.get(job_id) in ("queued", "running")
         if running:
             self._cmds.put(("update", (job_id, overrides)))
+            self._wake.set()
         return running
 
     def status(self, job_id: str) -> str | None:
@@ -210,6 +216,7 @@ class RayExecutor:
         """Kill every actor; returns the ids of jobs that were queued or running."""
         self._stopping.set()
         self._cmds.put(("stop", None))
+        self._wake.set()
         self._thread.join(timeout)
         with self._lock:
             return [j for j, s in self._status.items() if s in ("queued", "running")]
@@ -277,6 +284,12 @@ class RayExecutor:
                 next_resize = time.monotonic() + RESIZE_S
                 self._grow()
             self._assign()
+            if not busy and not self._pending and all(s.job is None for s in self._slots):
+                # nothing queued or running: sleep until a command comes (or the resize tick),
+                # instead of polling Ray 50 times a second
+                self._wake.wait(IDLE_WAIT_S)
+                self._wake.clear()
+                continue
             self._drain(IDLE_S if not busy else 0.0)
             self._check_slots()
         for s in self._slots:
