@@ -33,6 +33,7 @@ import functools
 import math
 import operator
 import sys
+import threading
 import warnings
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass
@@ -583,14 +584,22 @@ def _is_literal(node: ast.AST) -> bool:
     )
 
 
+#: ast.parse in two threads at once can fail with "SystemError: AST constructor recursion
+#: depth mismatch" (seen here on CPython 3.11.7 under `make soak`'s load test; cpython
+#: gh-106905 reports it in threaded programs). The server parses in its request threads, so
+#: parsing is serialized (a parse takes microseconds).
+_AST_LOCK = threading.Lock()
+
+
 def _ast_parse(text: str, mode: str) -> ast.AST:
-    if "\\" in text and ("'" in text or '"' in text):
-        # Only string literals with escapes make the tokenizer warn; strings are refused anyway.
-        # (catch_warnings is process-global, so it is used only on this rare path.)
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            return ast.parse(text, mode=mode)
-    return ast.parse(text, mode=mode)
+    with _AST_LOCK:
+        if "\\" in text and ("'" in text or '"' in text):
+            # Only string literals with escapes make the tokenizer warn; strings are refused anyway.
+            # (catch_warnings is process-global, so it is used only on this rare path.)
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                return ast.parse(text, mode=mode)
+        return ast.parse(text, mode=mode)
 
 
 def _statement_issue(text: str) -> str | None:

@@ -538,3 +538,17 @@ def test_arbitrary_text_gives_a_tree_or_a_problem_error(text):
         return
     assert parse(to_text(node), ["x", "y", "t"]) == node
     assert names_in(node) <= {"x", "y", "t"}
+
+
+def test_parsing_in_many_threads_at_once():
+    """The server parses expressions in its request threads: concurrent parses all succeed.
+    (Under `make soak`'s load, unserialized ast.parse failed in the server with "SystemError: AST
+    constructor recursion depth mismatch"; this in-process run seldom provokes that race, the
+    soak's load test is what found it.)"""
+    from concurrent.futures import ThreadPoolExecutor
+
+    text = "sin(x) * exp(-y / 2) + (x > 0) * min(t, 3) - abs(y) ** 2 + max(x, y) / (1 + x * x)"
+    expected = parse(text, ["x", "y", "t"], "f")
+    with ThreadPoolExecutor(8) as pool:
+        got = list(pool.map(lambda _: parse(text, ["x", "y", "t"], "f"), range(4000)))
+    assert all(g == expected for g in got)

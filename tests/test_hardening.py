@@ -155,7 +155,10 @@ def test_a_hanging_and_a_segfaulting_solver(make_server) -> None:
     ok = post_run(srv.url, {"problem": "dc_servo"})  # on the other worker meanwhile
     run = wait_run(srv.url, hung, until=lambda r: r["status"] == "running" and r["n_samples"] >= 100, timeout=30)
     pid = run["info"]["worker_pid"]
-    assert psutil.Process(pid).status() in (psutil.STATUS_SLEEPING, psutil.STATUS_DISK_SLEEP)  # blocked, not spinning
+    deadline = time.monotonic() + 20  # it computes up to step 150, then blocks in pause()
+    while psutil.Process(pid).status() not in (psutil.STATUS_SLEEPING, psutil.STATUS_DISK_SLEEP):
+        assert time.monotonic() < deadline, "the hung worker is not blocked"
+        time.sleep(0.05)
     t0 = time.monotonic()
     run = wait_run(srv.url, hung, timeout=30)
     ended_after = time.monotonic() - t0
