@@ -14,7 +14,7 @@ from fastapi import APIRouter, Query, Response
 
 from solvers import ProblemError
 
-from .common import NotFound, ServiceDep, SettingsDep, problem_json, resolve_problem
+from .common import NotFound, ServiceDep, SettingsDep, member_problem, problem_json, resolve_problem
 from .schemas import BatchCreated, BatchRequest, ErrorBody, GridSweep, ListSweep, RandomSweep, SearchSweep
 
 router = APIRouter(tags=["batches"])
@@ -76,7 +76,7 @@ def create_batch(body: BatchRequest, service: ServiceDep, settings: SettingsDep)
     members = []
     for i, o in enumerate(sets):
         try:
-            problem, _ = resolve_problem(base_json, o, settings)
+            problem = member_problem(base, o, settings)
         except ProblemError as err:
             raise ProblemError([(f"sweep.members.{i}.{p}" if p else f"sweep.members.{i}", m) for p, m in err.issues]) from None
         members.append((problem_json(problem), {**body.overrides, **o}))
@@ -125,7 +125,7 @@ def _create_search(body: BatchRequest, base: Any, ref: str, service: Any, settin
         ends = {int(math.ceil(prm.low)), int(math.floor(prm.high))} if prm.integer else {prm.low, prm.high}
         for value in sorted(ends):
             try:
-                resolve_problem(base_json, {prm.path: value}, settings)
+                member_problem(base, {prm.path: value}, settings)
             except ProblemError as err:
                 msg = "; ".join(f"{p}: {m}" if p and p != prm.path else m for p, m in err.issues)
                 raise ProblemError(f"at {value:g}: {msg}", f"sweep.ranges.{prm.path}") from None
@@ -140,8 +140,7 @@ def _create_search(body: BatchRequest, base: Any, ref: str, service: Any, settin
     )
 
     def make_member(o: dict[str, Any]) -> tuple[dict[str, Any], dict[str, Any]]:
-        problem, _ = resolve_problem(base_json, o, settings)
-        return problem_json(problem), {**body.overrides, **o}
+        return problem_json(member_problem(base, o, settings)), {**body.overrides, **o}
 
     record = {**sweep.model_dump(), "parallel": search.parallel, "objective": objective.model_dump()}
     batch_id, ids = service.searches.create(base_json, ref, record, search, make_member, sweep.baseline)
