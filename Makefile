@@ -52,6 +52,7 @@ bench: $(STAMP)
 	$(PY) benchmarks/codegen_rti.py
 	$(PY) benchmarks/codegen_cgmres.py
 	$(PY) benchmarks/batch_scaling.py
+	$(PY) benchmarks/tuning.py
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check solvers server problems tests benchmarks
