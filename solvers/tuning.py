@@ -150,6 +150,7 @@ class Search:
                     constraints_func=_constraints if self.objective.constraints else None,
                 )
         self._study = optuna.create_study(direction="minimize", sampler=sampler)
+        self._integer = {p.path for p in self.params if p.integer}
         self._dists: dict[str, Any] = {
             p.path: (
                 optuna.distributions.IntDistribution(math.ceil(p.low), math.floor(p.high), log=p.log)
@@ -180,7 +181,7 @@ class Search:
             warnings.simplefilter("ignore")
             for _ in range(min(self.parallel, self.trials - len(self._asked))):
                 trial = self._study.ask(self._dists)
-                values = {p: (int(v) if isinstance(self._dists[p], _int_dist()) else float(v)) for p, v in trial.params.items()}
+                values = {p: (int(v) if p in self._integer else float(v)) for p, v in trial.params.items()}
                 i = len(self._asked)
                 self._asked.append(values)
                 self._pending[i] = trial
@@ -215,12 +216,6 @@ class Search:
         self.trials = len(self._asked)
 
 
-def _int_dist() -> type:
-    import optuna
-
-    return optuna.distributions.IntDistribution
-
-
 def _constraints(trial: Any) -> Sequence[float]:
     return trial.user_attrs.get("constraints", [1.0])
 
@@ -239,7 +234,10 @@ def evidence(objective: Objective, trials: Sequence[tuple[dict[str, Any], Mappin
         row["constraints"] = {c.metric: (metrics or {}).get(c.metric) for c in objective.constraints}
         row["feasible"] = bool(ev and ev["feasible"])
         row["violation"] = ev["violation"] if ev else None
-        row["reason"] = (ev["reason"] if ev else None) if status == "succeeded" or not ev else f"the run {status}"
+        if ev is None:
+            row["reason"] = None  # still queued or running
+        else:
+            row["reason"] = ev["reason"] if status == "succeeded" else f"the run {status}"
         rows.append(row)
     feasible = [r for r in rows if r["feasible"]]
     best = None

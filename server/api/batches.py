@@ -118,9 +118,18 @@ def _create_search(body: BatchRequest, base: Any, ref: str, service: Any, settin
     if issues:
         raise ProblemError(issues)
     params = [Param(p, lo, hi, log=p in sweep.log, integer=p in sweep.integer) for p, (lo, hi) in sweep.ranges.items()]
-    for prm in params:
-        prm.check(f"sweep.ranges.{prm.path}")
-    base_json = problem_json(base)
+    try:  # the search checks its ranges (finite, ordered, log > 0, an integer inside)
+        search = Search(
+            params,
+            objective_from_dict(objective.model_dump()),
+            trials=sweep.trials,
+            method=sweep.method,
+            seed=sweep.seed,
+            parallel=sweep.parallel or settings.workers,
+            startup=sweep.startup,
+        )
+    except ProblemError as err:
+        raise ProblemError([(f"sweep.{p}", m) for p, m in err.issues]) from None
     for prm in params:  # each range's ends must make valid problems (the rest as given)
         ends = {int(math.ceil(prm.low)), int(math.floor(prm.high))} if prm.integer else {prm.low, prm.high}
         for value in sorted(ends):
@@ -129,15 +138,7 @@ def _create_search(body: BatchRequest, base: Any, ref: str, service: Any, settin
             except ProblemError as err:
                 msg = "; ".join(f"{p}: {m}" if p and p != prm.path else m for p, m in err.issues)
                 raise ProblemError(f"at {value:g}: {msg}", f"sweep.ranges.{prm.path}") from None
-    search = Search(
-        params,
-        objective_from_dict(objective.model_dump()),
-        trials=sweep.trials,
-        method=sweep.method,
-        seed=sweep.seed,
-        parallel=sweep.parallel or settings.workers,
-        startup=sweep.startup,
-    )
+    base_json = problem_json(base)
 
     def make_member(o: dict[str, Any]) -> tuple[dict[str, Any], dict[str, Any]]:
         return problem_json(member_problem(base, o, settings)), {**body.overrides, **o}
