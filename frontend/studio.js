@@ -196,7 +196,9 @@ async function startRun(parent = null) {
   setStatus("starting", "running");
   let created;
   try {
-    created = await postJSON("/runs", { problem: problemRef(), overrides: state.overrides, parent });
+    const body = { problem: problemRef(), overrides: state.overrides, parent };
+    if ($("pace").value !== "") body.pace = Number($("pace").value); // the API names a bad one
+    created = await postJSON("/runs", body);
   } catch (err) {
     showErrors(err);
     setStatus(err.status === 422 ? "invalid problem: see the marked fields" : err.message, "error");

@@ -70,21 +70,29 @@ class RunService:
         self.store.interrupt_unfinished()
 
     # ------------------------------------------------------------------ requests
-    def job(self, run_id: str, problem: dict[str, Any]) -> dict[str, Any]:
+    def job(self, run_id: str, problem: dict[str, Any], pace: float | None = None) -> dict[str, Any]:
         return {
             "id": run_id,
             "kind": "run",
             "problem": problem,
             "chunk_interval_s": self.settings.chunk_interval_s,
             "chunk_samples": self.settings.chunk_samples,
+            "pace": pace,
             # local workers write the run's start, chunks and end to the store themselves, in
             # parallel and off the API process (whose one interpreter lock limited the streams)
             "store_url": self.settings.db_url if isinstance(self.executor, LocalExecutor) else None,
         }
 
-    def create_run(self, problem: dict[str, Any], ref: str, overrides: dict[str, Any], parent: str | None) -> str:
+    def create_run(
+        self,
+        problem: dict[str, Any],
+        ref: str,
+        overrides: dict[str, Any],
+        parent: str | None,
+        pace: float | None = None,
+    ) -> str:
         run_id = self.store.create_run(problem=problem, problem_ref=ref, overrides=overrides, parent=parent)
-        self.executor.submit(self.job(run_id, problem))
+        self.executor.submit(self.job(run_id, problem, pace))
         return run_id
 
     def create_batch(

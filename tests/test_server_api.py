@@ -263,6 +263,22 @@ def test_live_parameters(server, finished_runs) -> None:
     assert error_items(api(server, "PATCH", "/runs/nope/parameters", json={"overrides": new}), 404)
 
 
+def test_paced_run_keeps_to_its_real_time_factor(server, finished_runs) -> None:
+    """A run with ``pace`` steps no faster than simulated time / pace of wall time and gives
+    the same trajectory as an unpaced one (pacing only waits between steps)."""
+    fast = post_run(server, "dc_servo:sine", **{"simulation.duration": 20.0})  # 200 steps of 0.1 s
+    r = api(server, "POST", "/runs", json={"problem": "dc_servo:sine", "overrides": {"simulation.duration": 20.0}, "pace": 10})
+    assert r.status_code == 202, r.text
+    paced = r.json()["id"]
+    run = wait_run(server.url, paced)
+    assert run["status"] == "succeeded" and run["info"]["pace"] == 10.0
+    took = dt.datetime.fromisoformat(run["finished_at"]) - dt.datetime.fromisoformat(run["started_at"])
+    assert took.total_seconds() >= 199 * 0.1 / 10  # the last step starts 19.9 s / 10 after the first
+    wait_run(server.url, fast)
+    a, b = (api(server, "GET", f"/runs/{i}/trajectory").json() for i in (paced, fast))
+    assert a["u"] == b["u"] and a["y"] == b["y"]
+
+
 # ---------------------------------------------------------------- batches
 GRID = {
     "controller.weights.input_rates": [[0.05], [0.1], [0.2], [0.4]],
@@ -351,6 +367,8 @@ BAD_INPUT = [
     ("NaN", b'{"problem": "dc_servo", "overrides": {"controller.weights.outputs": [NaN, 0]}}', "controller.weights.outputs.0", "finite"),
     ("negative duration", {"problem": "dc_servo", "overrides": {"simulation.duration": -1}}, "simulation.duration", ""),
     ("unknown parent", {"problem": "dc_servo", "parent": "nope"}, "parent", "no run 'nope'"),
+    ("zero pace", {"problem": "dc_servo", "pace": 0}, "pace", "greater than 0"),
+    ("pace not a number", {"problem": "dc_servo", "pace": "fast"}, "pace", "number"),
     ("inline problem missing fields", {"problem": {"kind": "linear", "name": "x"}}, "model", "required"),
 ]
 

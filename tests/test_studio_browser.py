@@ -122,7 +122,8 @@ def test_retune_mid_run_restart_overlay_download(server, guarded, tmp_path) -> N
     page = g.page
     page.select_option("#variant", "sine")
     page.wait_for_function("document.querySelector(\"input[data-path='simulation.duration']\").value === '20'")  # the variant's form
-    set_field(page, "input[data-path='simulation.duration']", "300")  # 3000 steps: long enough to retune mid-run
+    set_field(page, "input[data-path='simulation.duration']", "300")  # 3000 steps
+    page.fill("#pace", "50")  # at 50 x real time they take at least 6 s: time to retune mid-run
     page.click("#run")
     page.wait_for_function("window.studio && window.studio.samples >= 300", timeout=60_000)
     run_id = page.evaluate("window.studio.run")
@@ -131,6 +132,7 @@ def test_retune_mid_run_restart_overlay_download(server, guarded, tmp_path) -> N
     page.wait_for_function("document.getElementById('live-log').textContent.includes('applies from the next step')")
     page.wait_for_selector("#status[data-state='succeeded']", timeout=120_000)
     run = wait_run(server.url, run_id)
+    assert run["info"]["pace"] == 50.0
     assert len(run["changes"]) == 1, run["changes"]
     change = run["changes"][0]
     assert change["overrides"] == {"controller.weights.input_rates": [1.0]}

@@ -24,6 +24,13 @@ class RunRequest(BaseModel):
     problem: ProblemRef = Field(description="A library reference name[:variant] or an inline problem.")
     overrides: dict[str, Any] = Field(default_factory=dict, description="{dotted.path: value}")
     parent: str | None = Field(None, description="The run this one was derived from.")
+    pace: float | None = Field(
+        None,
+        gt=0,
+        le=1e6,
+        description="Real-time factor: simulated seconds per wall-clock second (1 = real time, 10 = ten "
+        "times faster). Unset, the run goes as fast as the solver does.",
+    )
 
 
 class Created(BaseModel):

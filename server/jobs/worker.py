@@ -221,6 +221,10 @@ class _Report:
         self.conn.send(("end", self.job_id, {**payload, "stored": stored}))
 
 
+#: how long a paced run sleeps between looks for live updates
+PACE_SLICE_S = 0.02
+
+
 def _run_closed_loop(conn: Connection, job: dict[str, Any], report: _Report) -> None:
     from solvers import Trajectory, design, load_problem, metrics
     from solvers.simulate import iter_closed_loop
@@ -228,6 +232,7 @@ def _run_closed_loop(conn: Connection, job: dict[str, Any], report: _Report) -> 
     job_id = job["id"]
     interval = float(job.get("chunk_interval_s", 0.02))
     max_chunk = int(job.get("chunk_samples", 100))
+    pace = job.get("pace")  # simulated seconds per wall-clock second, or None: as fast as it goes
     problem = load_problem(job["problem"])
     ctrl = (_DESIGN[0] if _DESIGN else design)(problem)
     loop = iter_closed_loop(problem, controller=ctrl)
@@ -238,17 +243,27 @@ def _run_closed_loop(conn: Connection, job: dict[str, Any], report: _Report) -> 
         "mode": "ocp" if loop.mode == "ocp" else "closed_loop",
         "steps": loop.n_steps,
     }
+    if pace:
+        info["pace"] = float(pace)
     report.started(info, _versions())
     samples: list[Any] = []
     buf: list[dict[str, Any]] = []
     created: list[float] = []
-    last_send = time.monotonic()
+    last_send = t0 = time.monotonic()
     k = 0
-    while True:
-        while conn.poll():  # live retuning between steps
+
+    def take_updates() -> None:  # live retuning between steps
+        while conn.poll():
             msg = conn.recv()
             if msg[0] == "update":
                 _apply_update(conn, job_id, ctrl, msg[1], k, k * loop.ts)
+
+    while True:
+        take_updates()
+        if pace and k:  # the k-th step starts at k ts / pace of wall time; updates still arrive
+            while (wait := t0 + k * loop.ts / pace - time.monotonic()) > 0:
+                time.sleep(min(wait, PACE_SLICE_S))
+                take_updates()
         try:
             s = next(loop)
         except StopIteration:
