@@ -69,12 +69,15 @@ class Server:
         post = time.perf_counter() - t0
         r.raise_for_status()
         bid = r.json()["id"]
-        while True:
-            b = httpx.get(f"{self.url}/api/batches/{bid}", timeout=30).json()
-            if b["status"] == "finished":
-                break
+        # poll with the light run counts (two COUNT queries), not GET /batches/{id}, whose
+        # 200-row metrics table, built 10 times a second, took CPU from the runs measured
+        while any(
+            httpx.get(f"{self.url}/api/runs", params={"batch": bid, "status": st, "limit": 1}, timeout=30).json()["total"]
+            for st in ("queued", "running")
+        ):
             time.sleep(0.1)
         wall = time.perf_counter() - t0
+        b = httpx.get(f"{self.url}/api/batches/{bid}", timeout=30).json()
         if b["counts"] != {"succeeded": n}:
             raise RuntimeError(f"batch not all succeeded: {b['counts']}")
         return (wall, post) if timed_post else wall

@@ -30,6 +30,13 @@ class Settings(BaseSettings):
     database_url: str = Field("", description="SQLAlchemy URL; default sqlite:///<data_dir>/mpc_studio.db.")
     executor: str = Field("local", pattern="^(local|ray)$")
     ray_address: str = "auto"
+    ray_store: str = Field(
+        "auto",
+        pattern="^(auto|direct|api)$",
+        description="Who writes a Ray job's samples to the store: 'direct' (the Ray workers, which must reach "
+        "the database: a server database, or the SQLite file of a cluster on this machine), 'api' (the API "
+        "process, from the stream), 'auto' (direct for a PostgreSQL URL or a cluster on a loopback address).",
+    )
     workers: int = Field(default_factory=lambda: os.cpu_count() or 1, ge=1, le=256)
     host: str = "127.0.0.1"
     port: int = Field(8000, ge=0, le=65535)
@@ -45,6 +52,12 @@ class Settings(BaseSettings):
     cors_origins: str = Field("", description="Comma-separated origins; empty: CORS off.")
     chunk_interval_s: float = Field(0.02, gt=0, description="Workers send samples at least this often.")
     chunk_samples: int = Field(100, ge=1, description="... or every this many samples.")
+    batch_chunk_interval_s: float = Field(
+        0.5,
+        gt=0,
+        description="Batch members send and store their samples this often (up to 2000 at a time): fewer "
+        "transactions per run; someone who follows a member sees it in steps of this length.",
+    )
     sqlite_max_pages: int = Field(
         0, ge=0, description="A size limit of the SQLite store in pages (PRAGMA max_page_count, 4 KiB pages); 0: none."
     )

@@ -22,11 +22,26 @@ from typing import Any
 
 from .config import Settings
 from .jobs import Executor, LocalExecutor
-from .store import FULL_MESSAGE, Store, is_store_full
+from .store import FULL_MESSAGE, Store, codec, is_store_full
 from .streams import Hub
 from .tuning import Searches
 
+#: at most this many samples per chunk of a batch member
+BATCH_CHUNK_SAMPLES = 2000
+
 log = logging.getLogger("mpc_studio.service")
+
+
+def ray_writes_store(settings: Settings) -> bool:
+    """Whether the Ray workers write to the store themselves (settings.ray_store): 'auto' says
+    yes for a server database (PostgreSQL) or a cluster on this machine (a loopback address),
+    whose workers see the same SQLite file."""
+    if settings.ray_store != "auto":
+        return settings.ray_store == "direct"
+    if not settings.db_url.startswith("sqlite"):
+        return True
+    host = settings.ray_address.rsplit(":", 1)[0].strip("[]")
+    return host in ("127.0.0.1", "localhost", "::1") or host.startswith("127.")
 
 
 class RunService:
@@ -41,10 +56,16 @@ class RunService:
         self.executor: Executor = executor or LocalExecutor(
             settings.workers, self.on_event, job_timeout_s=settings.job_timeout_s
         )
+        # local workers write each run's start, chunks and end to the store themselves (in
+        # parallel and off the API process, whose one interpreter lock limited the streams);
+        # Ray workers do too when they can reach the database (settings.ray_store)
+        self._workers_store = isinstance(self.executor, LocalExecutor) or (
+            settings.executor == "ray" and ray_writes_store(settings)
+        )
         self.latency: list[float] = []  # worker creation -> hub publish, seconds (diagnostics)
         self._analyses: set[str] = set()  # analysis jobs queued or running (their events differ)
         self._exports: dict[str, Future[bytes]] = {}  # C exports queued or running
-        self.searches = Searches(store, lambda run_id, problem: self.executor.submit(self.job(run_id, problem)))
+        self.searches = Searches(store, lambda run_id, problem: self.executor.submit(self.job(run_id, problem, batch=True)))
 
     def start(self) -> None:
         # the app, its imports and the store are loaded: exempt them from the cyclic garbage
@@ -70,17 +91,17 @@ class RunService:
         self.store.interrupt_unfinished()
 
     # ------------------------------------------------------------------ requests
-    def job(self, run_id: str, problem: dict[str, Any], pace: float | None = None) -> dict[str, Any]:
+    def job(self, run_id: str, problem: dict[str, Any], pace: float | None = None, batch: bool = False) -> dict[str, Any]:
+        st = self.settings
         return {
             "id": run_id,
             "kind": "run",
             "problem": problem,
-            "chunk_interval_s": self.settings.chunk_interval_s,
-            "chunk_samples": self.settings.chunk_samples,
+            # a batch member is seldom followed live: larger chunks, fewer store transactions
+            "chunk_interval_s": max(st.chunk_interval_s, st.batch_chunk_interval_s) if batch else st.chunk_interval_s,
+            "chunk_samples": max(st.chunk_samples, BATCH_CHUNK_SAMPLES) if batch else st.chunk_samples,
             "pace": pace,
-            # local workers write the run's start, chunks and end to the store themselves, in
-            # parallel and off the API process (whose one interpreter lock limited the streams)
-            "store_url": self.settings.db_url if isinstance(self.executor, LocalExecutor) else None,
+            "store_url": self.settings.db_url if self._workers_store else None,
         }
 
     def create_run(
@@ -104,7 +125,7 @@ class RunService:
     ) -> tuple[str, list[str]]:
         batch_id, ids = self.store.create_batch(base=base, sweep=sweep, members=members, problem_ref=ref)
         for run_id, (problem, _) in zip(ids, members, strict=True):
-            self.executor.submit(self.job(run_id, problem))
+            self.executor.submit(self.job(run_id, problem, batch=True))
         return batch_id, ids
 
     def create_analysis(self, problem: dict[str, Any], ref: str, overrides: dict[str, Any], analysis: str) -> str:
@@ -150,14 +171,18 @@ class RunService:
                     info["worker_pid"] = payload["pid"]  # which process ran it (diagnostics, fault tests)
                 self.store.mark_started(job_id, info=info, versions=payload.get("versions"))
         elif kind == "samples":
-            samples = payload["samples"]
+            # a chunk as the worker encoded it (server.store.codec): stored as it is, decoded
+            # only when someone follows the run (a subscriber registers before it reads the
+            # stored backlog, and the chunk is stored before this check: nothing is missed)
             if not payload.get("stored"):
-                self.store.append_samples(job_id, samples)
+                self.store.append_encoded(job_id, payload["k_first"], payload["k_last"], payload["encoded"])
             now = time.time()
             created = payload.get("created_at") or []
             self.latency += [now - c for c in created[-5:]]
             del self.latency[:-10000]
-            self.hub.publish(job_id, {"type": "samples", "samples": samples, "created_at": created})
+            if self.hub.subscribers(job_id):
+                samples = codec.decode(payload["encoded"])
+                self.hub.publish(job_id, {"type": "samples", "samples": samples, "created_at": created})
         elif kind == "change":
             self.store.add_change(job_id, payload)
             self.hub.publish(job_id, {"type": "change", **payload})

@@ -75,26 +75,34 @@ class Sample:
     events: list[dict[str, Any]] = field(default_factory=list)
     predicted_poses: dict[str, Any] | None = None
 
+    #: the fields that are numeric arrays (the rest is :meth:`meta_dict`)
+    ARRAYS = ("x", "y", "meas", "u", "ref", "md", "predicted_x", "predicted_u")
+
     def to_dict(self) -> dict[str, Any]:
-        d = {
-            "k": self.k,
-            "t": self.t,
-            "x": _list(self.x),
-            "y": _list(self.y),
-            "meas": _list(self.meas),
-            "u": _list(self.u),
-            "ref": _list(self.ref),
-            "md": _list(self.md),
-            "status": self.status,
-            "iterations": self.iterations,
-            "solve_time_s": self.solve_time_s,
-            "cost": _num(self.cost),
-            "predicted_x": None if self.predicted_x is None else _list(self.predicted_x),
-            "predicted_u": None if self.predicted_u is None else _list(self.predicted_u),
-            "info": {k: _num(v) for k, v in self.info.items()},
-            "poses": self.poses,
-            "events": self.events,
-        }
+        """JSON-ready: arrays as nested lists, non-finite numbers as None."""
+        d: dict[str, Any] = {"k": self.k, "t": self.t}
+        for name in self.ARRAYS:
+            v = getattr(self, name)
+            d[name] = None if v is None else _list(v)
+        d.update(self.meta_dict(skip=self.ARRAYS))
+        return d
+
+    def meta_dict(self, skip: Any = ()) -> dict[str, Any]:
+        """The JSON-ready fields of :meth:`to_dict` except the array fields named in ``skip``."""
+        d: dict[str, Any] = {"k": self.k, "t": self.t}
+        for name in self.ARRAYS:
+            if name not in skip:
+                v = getattr(self, name)
+                d[name] = None if v is None else _list(v)
+        d.update(
+            status=self.status,
+            iterations=self.iterations,
+            solve_time_s=self.solve_time_s,
+            cost=_num(self.cost),
+            info={k: _num(v) for k, v in self.info.items()},
+            poses=self.poses,
+            events=self.events,
+        )
         if self.predicted_poses is not None:
             d["predicted_poses"] = self.predicted_poses
         return d

@@ -187,7 +187,9 @@ BATCH = {"problem": "dc_servo:sine", "overrides": {"simulation.duration": 40.0},
 
 
 def test_kill9_of_a_worker_mid_batch(make_server) -> None:
-    srv = make_server()
+    # batch members store their samples every 0.5 s by default; the 0.3 s members here would
+    # store nothing before they end: chunks of 20 ms, so the victim dies with samples stored
+    srv = make_server(env={"MPC_STUDIO_BATCH_CHUNK_INTERVAL_S": "0.02"})
     b = httpx.post(f"{srv.url}/api/batches", json=BATCH, timeout=60).json()
     _URL[0] = srv.url
     plain = post_run(srv.url, inline("fault_segv"))  # without the plugin setting: an ordinary dc_servo

@@ -62,19 +62,35 @@ def test_batch_of_40_on_ray_with_a_cancel_and_a_killed_worker(make_server, ray_h
     assert ks == list(range(len(ref["t"])))
 
 
+def test_ray_workers_write_the_store_when_they_can_reach_it() -> None:
+    from server.config import Settings
+    from server.service import ray_writes_store
+
+    sqlite = {"executor": "ray", "data_dir": "/tmp/x"}
+    assert ray_writes_store(Settings(**sqlite, ray_address="127.0.0.1:6379"))  # same machine, same file
+    assert ray_writes_store(Settings(**sqlite, ray_address="localhost:6379"))
+    assert not ray_writes_store(Settings(**sqlite, ray_address="10.0.0.7:6379"))  # another node: not the file
+    assert not ray_writes_store(Settings(**sqlite, ray_address="auto"))
+    pg = "postgresql+psycopg://u@db:5432/mpc"
+    assert ray_writes_store(Settings(executor="ray", database_url=pg, ray_address="10.0.0.7:6379"))
+    assert not ray_writes_store(Settings(executor="ray", database_url=pg, ray_address="10.0.0.7:6379", ray_store="api"))
+    assert ray_writes_store(Settings(**sqlite, ray_address="10.0.0.7:6379", ray_store="direct"))
+
+
 def test_live_update_and_timeout_on_ray(make_server, ray_head) -> None:
-    s = make_server(
-        env={"MPC_STUDIO_EXECUTOR": "ray", "MPC_STUDIO_RAY_ADDRESS": ray_head, "MPC_STUDIO_VISER": "false", "MPC_STUDIO_JOB_TIMEOUT_S": "8"}
-    )
-    # a live retune reaches the running task through its mailbox and is recorded
-    r = httpx.post(f"{s.url}/api/runs", json={"problem": "dc_servo:sine", "overrides": {"simulation.duration": 200.0}}, timeout=30)
+    # here the API stores what the Ray workers send (the batch test above has them write)
+    env = {"MPC_STUDIO_EXECUTOR": "ray", "MPC_STUDIO_RAY_ADDRESS": ray_head, "MPC_STUDIO_RAY_STORE": "api"}
+    s = make_server(env={**env, "MPC_STUDIO_VISER": "false", "MPC_STUDIO_JOB_TIMEOUT_S": "6"})
+    # a live retune reaches the running task through its mailbox and is recorded (the run is
+    # paced at 100 x real time: 2 s, time enough to retune it)
+    r = httpx.post(f"{s.url}/api/runs", json={"problem": "dc_servo:sine", "overrides": {"simulation.duration": 200.0}, "pace": 100}, timeout=30)
     run_id = r.json()["id"]
     wait_run(s.url, run_id, timeout=120, until=lambda run: run["n_samples"] > 50)
     p = httpx.patch(f"{s.url}/api/runs/{run_id}/parameters", json={"overrides": {"controller.weights.outputs": [5.0, 0.0]}}, timeout=30)
     assert p.status_code in (200, 202), p.text
     done = wait_run(s.url, run_id, timeout=120)
-    assert done["status"] == "succeeded" and done["changes"] and done["changes"][0]["overrides"] == {"controller.weights.outputs": [5.0, 0.0]}
-    # the job timeout (8 s from the job's start) ends a run that takes too long, saying why
+    assert done["status"] == "succeeded" and done["changes"] and done["changes"][0]["overrides"] == {"controller.weights.outputs": [5.0, 0.0]}, done
+    # the job timeout (6 s from the job's start) ends a run that takes too long, saying why
     t0 = time.monotonic()
     r = httpx.post(f"{s.url}/api/runs", json={"problem": "dc_servo:sine", "overrides": {"simulation.duration": 20000.0}}, timeout=30)
     late = wait_run(s.url, r.json()["id"], timeout=120)

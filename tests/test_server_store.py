@@ -12,7 +12,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from server.store import Store
-from server.store.codec import decode, dumps, encode, json_safe
+from server.store.codec import decode, dumps, encode, encode_samples, json_safe
 from solvers import closed_loop, load_problem
 
 
@@ -76,6 +76,40 @@ def test_codec_round_trip_of_a_real_closed_loop() -> None:
     payload = encode(samples)
     assert decode(payload) == samples
     assert len(payload) < len(json.dumps(samples))  # compact: binary arrays, compressed header
+
+
+def _first_samples(name: str, n: int) -> list[Any]:
+    from solvers.simulate import iter_closed_loop
+
+    out = []
+    for s in iter_closed_loop(load_problem(name)):
+        out.append(s)
+        if len(out) == n:
+            break
+    return out
+
+
+@pytest.mark.parametrize("name", ["dc_servo:sine", "cartpole", "thermostat", "bouncing_ball_2d"])
+def test_encode_samples_of_the_worker_equals_encode_of_the_dicts(name: str) -> None:
+    """The worker's fast path (straight from Sample objects) decodes to what the dict path
+    gives, for a linear, a nonlinear (poses, predicted poses) and nonsmooth problems."""
+    chunk = _first_samples(name, 12)
+    dicts = [s.to_dict() for s in chunk]
+    assert decode(encode_samples(chunk)) == dicts == decode(encode(dicts))
+
+
+def test_encode_samples_with_non_finite_values_missing_and_ragged_predictions() -> None:
+    import numpy as np
+
+    chunk = _first_samples("dc_servo", 4)
+    chunk[0].x = np.array([np.nan, np.inf, 1.0, -np.inf])[: chunk[0].x.size]
+    chunk[1].predicted_x = None  # no prediction at one step: the field goes to the JSON part
+    chunk[2].predicted_u = chunk[2].predicted_u[:-1]  # a shorter one: ragged, JSON part too
+    chunk[3].cost = math.nan
+    dicts = [s.to_dict() for s in chunk]
+    assert dicts[0]["x"][:2] == [None, None] and dicts[3]["cost"] is None
+    assert decode(encode_samples(chunk)) == dicts
+    assert decode(encode_samples([])) == []
 
 
 def test_codec_refuses_foreign_bytes() -> None:
@@ -145,6 +179,16 @@ def test_append_drops_repeated_k(store: Store) -> None:
     assert got == [sample(k) for k in range(5)]
     assert [s["k"] for s in store.read_samples(run, from_k=3)] == [3, 4]
     assert store.read_samples(run, from_k=10) == []
+    assert store.get_run(run)["n_samples"] == 5  # type: ignore[index]
+
+
+def test_append_encoded_drops_repeated_k_as_append_samples_does(store: Store) -> None:
+    run = new_run(store)
+    assert store.append_encoded(run, 0, 2, encode([sample(0), sample(1), sample(2)])) == 3
+    assert store.append_encoded(run, 1, 2, encode([sample(1), sample(2)])) == 0  # a retry: all seen
+    assert store.append_encoded(run, 2, 4, encode([sample(2), sample(3), sample(4)])) == 2  # the seam
+    assert store.append_encoded("no-such-run", 0, 0, encode([sample(0)])) == 0
+    assert store.read_samples(run) == [sample(k) for k in range(5)]
     assert store.get_run(run)["n_samples"] == 5  # type: ignore[index]
 
 

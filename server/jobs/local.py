@@ -327,7 +327,7 @@ class LocalExecutor:
         if kind == "started":
             self._emit(job_id, "started", msg[2])
         elif kind == "samples":
-            self._emit(job_id, "samples", {"samples": msg[2], "created_at": msg[3], "stored": len(msg) > 4 and bool(msg[4])})
+            self._emit(job_id, "samples", {**msg[2], "stored": bool(msg[3])})
         elif kind in ("change", "update_error"):
             self._emit(job_id, kind, msg[2])
         elif kind == "end":

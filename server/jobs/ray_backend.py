@@ -8,9 +8,10 @@ that stay idle for 10 s), as the local executor keeps warm processes. Each job i
 task (``_Runner.run``) running the local worker's own job code (server.jobs.worker._run_job)
 with a connection object whose ``send`` puts the worker's messages into an ``_Outbox`` actor
 and whose ``poll``/``recv`` read live updates from a ``_Mailbox`` actor (checked at most every
-``POLL_S``, not at every controller step). The worker stores nothing itself here (no
-``store_url``: a remote node may not see the API's database file); the service stores what
-it receives, exactly as for unstored local messages.
+``POLL_S``, not at every controller step). When the Ray workers can reach the database
+(``settings.ray_store``: a PostgreSQL URL, or the SQLite file of a cluster on this machine)
+the job carries the ``store_url`` and they store each run's start, chunks and end themselves,
+as local workers do; otherwise the service stores what it receives.
 
 One supervisor thread in the API process makes every Ray call (``ray.init``, task
 submission, ``ray.wait``, the outbox reads, ``ray.cancel``); the API threads only put
@@ -335,8 +336,7 @@ class RayExecutor:
                 return busy
             busy = True
             if kind == "submit":
-                job = dict(arg)
-                job.pop("store_url", None)  # a remote node may not see the API's database
+                job = dict(arg)  # with a store_url when the workers can reach the database
                 self._max_k[job["id"]] = -1
                 self._pending.append(job)
             elif kind == "cancel":
@@ -396,24 +396,28 @@ class RayExecutor:
         elif kind == "samples":
             # a retried job sends its samples again from k = 0: forward only the new ones
             # (and only the next ones in order: the forwarded samples stay one contiguous run)
-            last = self._max_k.get(job_id, -1)
-            fresh = []
-            for x, c in zip(msg[2], msg[3], strict=False):
-                if int(x.get("k", 0)) == last + 1:
-                    fresh.append((x, c))
-                    last += 1
-            if fresh:
-                self._max_k[job_id] = last
-                self._emit(
-                    job_id,
-                    "samples",
-                    {"samples": [x for x, _ in fresh], "created_at": [c for _, c in fresh], "stored": False},
-                )
+            chunk, last = msg[2], self._max_k.get(job_id, -1)
+            k_first, k_last = int(chunk["k_first"]), int(chunk["k_last"])
+            if k_last <= last or k_first > last + 1:
+                return
+            if k_first <= last:  # a retry's chunk that overlaps what was forwarded: the slow way
+                from ..store import codec
+
+                samples, created = codec.decode(chunk["encoded"]), chunk["created_at"]
+                keep = [i for i, x in enumerate(samples) if int(x["k"]) > last]
+                chunk = {
+                    "encoded": codec.encode([samples[i] for i in keep]),
+                    "k_first": last + 1,
+                    "k_last": k_last,
+                    "created_at": [created[i] for i in keep if i < len(created)],
+                }
+            self._max_k[job_id] = k_last
+            self._emit(job_id, "samples", {**chunk, "stored": bool(msg[3])})
         elif kind in ("change", "update_error"):
             self._emit(job_id, kind, msg[2])
         elif kind == "end":
             slot.job, slot.ref = None, None  # the actor is free (its task returns next)
-            self._finish(job_id, {**msg[2], "stored": False})
+            self._finish(job_id, msg[2])
 
     def _check_slots(self) -> None:
         now = time.monotonic()

@@ -196,11 +196,18 @@ class _Report:
             ("started", self.job_id, {"info": info, "versions": versions, "pid": os.getpid(), "stored": stored})
         )
 
-    def samples(self, buf: list[dict[str, Any]], created: list[float]) -> None:
+    def samples(self, chunk: list[Any], created: list[float]) -> None:
+        """One chunk of samples, encoded once (server.store.codec): stored, then sent as
+        bytes that the API decodes only when someone follows the run."""
+        from server.store import codec
+
+        payload = codec.encode_samples(chunk)
+        k_first, k_last = int(chunk[0].k), int(chunk[-1].k)
         if self.store is not None:
             self._orphaned()
-            self.store.append_samples(self.job_id, buf)
-        self.conn.send(("samples", self.job_id, buf, created, self.store is not None))
+            self.store.append_encoded(self.job_id, k_first, k_last, payload)
+        chunk_msg = {"encoded": payload, "k_first": k_first, "k_last": k_last, "created_at": created}
+        self.conn.send(("samples", self.job_id, chunk_msg, self.store is not None))
 
     def end(self, payload: dict[str, Any]) -> None:
         stored = False
@@ -247,7 +254,7 @@ def _run_closed_loop(conn: Connection, job: dict[str, Any], report: _Report) -> 
         info["pace"] = float(pace)
     report.started(info, _versions())
     samples: list[Any] = []
-    buf: list[dict[str, Any]] = []
+    buf: list[Any] = []  # the samples not yet sent
     created: list[float] = []
     last_send = t0 = time.monotonic()
     k = 0
@@ -269,7 +276,7 @@ def _run_closed_loop(conn: Connection, job: dict[str, Any], report: _Report) -> 
         except StopIteration:
             break
         samples.append(s)
-        buf.append(s.to_dict())
+        buf.append(s)
         created.append(time.time())
         k += 1
         now = time.monotonic()

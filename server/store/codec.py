@@ -84,6 +84,34 @@ def encode(samples: list[dict[str, Any]]) -> bytes:
     return MAGIC + struct.pack("<I", len(header)) + header + b"".join(buffers)
 
 
+def encode_samples(samples: list[Any]) -> bytes:
+    """``encode([s.to_dict() for s in samples])``, decoded alike, from ``solvers.Sample``
+    objects: their arrays are stacked as they are (non-finite values stored as NaN, as
+    to_dict's None), the rest comes from ``Sample.meta_dict``. A field that some sample
+    lacks (no prediction) or whose shape differs between samples goes to the JSON part as
+    to_dict gives it."""
+    arrays: dict[str, tuple[int, list[int]]] = {}
+    buffers: list[bytes] = []
+    offset = 0
+    for name in ARRAY_FIELDS if samples else ():
+        values = [getattr(s, name) for s in samples]
+        if any(v is None for v in values):
+            continue
+        parts = [np.asarray(v, dtype=np.float64) for v in values]
+        if len({a.shape for a in parts}) != 1:
+            continue
+        arr = np.stack(parts)
+        if not np.isfinite(arr).all():
+            arr = np.where(np.isfinite(arr), arr, np.nan)
+        buf = arr.tobytes()
+        arrays[name] = (offset, list(arr.shape))
+        buffers.append(buf)
+        offset += len(buf)
+    meta = [s.meta_dict(skip=arrays) for s in samples]
+    header = zlib.compress(dumps({"arrays": arrays, "meta": meta}).encode())
+    return MAGIC + struct.pack("<I", len(header)) + header + b"".join(buffers)
+
+
 def _depth(v: Any) -> int:
     d = 0
     while isinstance(v, list):

@@ -355,6 +355,23 @@ class Store:
             r.n_samples = int(fresh[-1]["k"]) + 1
             return len(fresh)
 
+    def append_encoded(self, run_id: str, k_first: int, k_last: int, payload: bytes) -> int:
+        """Store a chunk the worker has encoded (``codec.encode_samples``) for samples
+        k_first..k_last, as ``append_samples`` does: samples already stored are dropped (a
+        chunk that overlaps them is decoded and its fresh part stored). Returns the number
+        stored."""
+        with self.Session.begin() as s:
+            r = s.get(Run, run_id, with_for_update=True)
+            if r is None or k_last < r.n_samples:
+                return 0
+            if k_first < r.n_samples:  # a retry's overlap: rare, so the slow way
+                fresh = [x for x in codec.decode(payload) if int(x["k"]) >= r.n_samples]
+                k_first, payload = int(fresh[0]["k"]), codec.encode(fresh)
+            seq = s.scalar(select(func.count()).where(SampleChunk.run_id == run_id)) or 0
+            s.add(SampleChunk(run_id=run_id, seq=int(seq), k_first=k_first, k_last=k_last, payload=payload))
+            r.n_samples = k_last + 1
+            return k_last - k_first + 1
+
     def read_samples(self, run_id: str, from_k: int = 0) -> list[dict[str, Any]]:
         with self.Session() as s:
             rows = s.scalars(
