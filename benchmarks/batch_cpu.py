@@ -36,7 +36,10 @@ def batch(url: str, n: int) -> None:
     grid = {"controller.weights.input_rates": [[0.05 + 0.001 * i] for i in range(n)]}
     r = httpx.post(f"{url}/api/batches", json={"problem": "dc_servo", "sweep": {"type": "grid", "grid": grid}}, timeout=120)
     bid = r.json()["id"]
-    while httpx.get(f"{url}/api/batches/{bid}", timeout=30).json()["status"] != "finished":
+    while any(  # the light run counts, as batch_scaling.py polls
+        httpx.get(f"{url}/api/runs", params={"batch": bid, "status": st, "limit": 1}, timeout=30).json()["total"]
+        for st in ("queued", "running")
+    ):
         time.sleep(0.1)
 
 

@@ -157,6 +157,14 @@ def main() -> None:
     print(f"throughput Ray 2 CPUs / local 1 worker: {r_ray:.2f}x")
     ray_over = (med["Ray, 2 CPUs"] * 2 / n - per_run) * 1e3
     print(f"Ray overhead per run: {ray_over:.1f} ms (goal <= 20 ms); direct closed_loop: {per_run * 1e3:.1f} ms per run")
+    # the machine's speed drifts between rounds: the ratios within each round (the backends
+    # ran minutes apart, not hours) are the steadier figures
+    paired = [a / b for a, b in zip(walls["local, 1 worker"], walls["local, 2 workers"], strict=True)]
+    ray_paired = [
+        (r * 2 / n - d / n) * 1e3 for r, d in zip(walls["Ray, 2 CPUs"], walls["direct closed_loop"], strict=True)
+    ]
+    print(f"per round: 2 workers / 1 worker {[round(x, 2) for x in paired]}, median {np.median(paired):.2f}x")
+    print(f"per round: Ray overhead {[round(x, 1) for x in ray_paired]} ms, median {np.median(ray_paired):.1f} ms")
 
 
 if __name__ == "__main__":

@@ -13,6 +13,9 @@ sample. :class:`ScenePoser` gives the ``Sample.poses`` dict:
 
 from __future__ import annotations
 
+import json
+import threading
+from collections import OrderedDict
 from typing import Any
 
 import casadi as ca
@@ -114,10 +117,36 @@ def make_poser(problem: Any, states: list[str] | None = None) -> ScenePoser | No
     return ScenePoser(problem.scene, states if states is not None else st, inputs, params)
 
 
+#: check_scene's answers by what they depend on (the scene, the model, the plant): a batch's
+#: members mostly differ in weights, and compiling the same scene again took 40 % of the
+#: validation of a dc_servo member
+_CHECKED: OrderedDict[str, list[tuple[str, str]]] = OrderedDict()
+_CHECKED_MAX = 64
+_CHECKED_LOCK = threading.Lock()  # the API validates in several threads
+
+
 def check_scene(problem: Any) -> list[tuple[str, str]]:
     """The scene's issues (parse errors, unknown names), for validation."""
+    sim = getattr(problem, "simulation", None)
+    parts = {
+        "kind": getattr(problem, "kind", "linear"),
+        "model": problem.model.model_dump(mode="json"),
+        "plant": getattr(getattr(sim, "plant", None), "model_dump", lambda **_: None)(mode="json"),
+        "scene": problem.scene.model_dump(mode="json") if problem.scene is not None else None,
+    }
+    key = json.dumps(parts, sort_keys=True, default=str)
+    with _CHECKED_LOCK:
+        hit = _CHECKED.get(key)
+        if hit is not None:
+            _CHECKED.move_to_end(key)
+            return list(hit)
     try:
         make_poser(problem)
+        issues: list[tuple[str, str]] = []
     except ProblemError as err:
-        return err.issues
-    return []
+        issues = list(err.issues)
+    with _CHECKED_LOCK:
+        _CHECKED[key] = issues
+        while len(_CHECKED) > _CHECKED_MAX:
+            _CHECKED.popitem(last=False)
+    return list(issues)

@@ -82,3 +82,25 @@ def test_samples_carry_the_predicted_paths_of_a_nonlinear_problem() -> None:
     assert paths["tip"][0] == pytest.approx(first["tip"]["position"], abs=1e-12)
     assert paths["pole"][-1] == pytest.approx(poser.poses(s["t"] + (len(X) - 1) * loop.ts, X[-1], s["predicted_u"][-1])["pole"]["points"][-1], abs=1e-12)
     assert "predicted_poses" not in next(iter_closed_loop(load_problem("dc_servo"))).to_dict()
+
+
+def test_scene_checks_are_remembered_only_for_the_same_scene_model_and_plant():
+    """Validation remembers a scene's check by scene, model and plant (batch members differ in
+    weights): a weight change reuses it, renamed states are checked again and refused."""
+    from solvers import scene as scene_mod
+
+    pb = load_problem("double_integrator")
+    names = [s.name for s in pb.model.states] if pb.model.states else ["x1", "x2"]
+    scene = {"bodies": [{"name": "mass", "shape": "box", "position": [names[0], "0", "0"]}]}
+    pb = apply_overrides(pb, {"scene": scene})  # checked (or remembered)
+    before = len(scene_mod._CHECKED)
+    apply_overrides(pb, {"controller.horizon": pb.controller.horizon + 1})  # same scene and model
+    assert len(scene_mod._CHECKED) == before
+    renamed = [{"name": f"{n}_renamed"} for n in names]
+    with pytest.raises(ProblemError) as err:
+        apply_overrides(pb, {"model.states": renamed})
+    assert any(p == "scene.bodies.0.position.0" for p, _ in err.value.issues), err.value.issues
+    for _ in range(2):  # a bad scene is refused every time, from memory too
+        with pytest.raises(ProblemError) as err2:
+            apply_overrides(pb, {"scene": {"bodies": [{"name": "a", "shape": "box", "position": ["nope", "0", "0"]}]}})
+        assert any(p == "scene.bodies.0.position.0" for p, _ in err2.value.issues)
