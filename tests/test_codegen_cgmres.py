@@ -25,7 +25,7 @@ def bundle(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, object]:
         p = root / path
         p.parent.mkdir(parents=True, exist_ok=True)
         p.write_bytes(data if isinstance(data, bytes) else data.encode())
-    r = subprocess.run(["make", "-s", "CC=gcc"], cwd=root, capture_output=True, text=True, timeout=300)
+    r = subprocess.run(["make", "-s", "-j2", "CC=gcc"], cwd=root, capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stdout + r.stderr
     return root, b
 

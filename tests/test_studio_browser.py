@@ -162,7 +162,8 @@ def test_retune_mid_run_restart_overlay_download(server, guarded, tmp_path) -> N
     rows = list(csv.reader(io.StringIO(path.read_text())))
     assert rows[0][:2] == ["k", "t"] and len(rows) == 3001
     assert path.read_bytes() == httpx.get(f"{server.url}/api/runs/{run_id}/trajectory?format=csv", timeout=60).content
-    # restart from t = 0 as a child run: both drawn, the parent dashed
+    # restart from t = 0 as a child run (unpaced): both drawn, the parent dashed
+    page.fill("#pace", "")
     page.click("#restart")
     page.wait_for_function(f"window.studio.run !== {run_id!r} && window.studio.status === 'succeeded'", timeout=120_000)
     child_id = page.evaluate("window.studio.run")
