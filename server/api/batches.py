@@ -14,7 +14,7 @@ from fastapi import APIRouter, Query, Response
 
 from solvers import ProblemError
 
-from .common import NotFound, ServiceDep, SettingsDep, member_problem, problem_json, resolve_problem
+from .common import NotFound, ServiceDep, SettingsDep, json_object, member_problem, problem_json, resolve_problem
 from .schemas import BatchCreated, BatchRequest, ErrorBody, GridSweep, ListSweep, RandomSweep, SearchSweep
 
 router = APIRouter(tags=["batches"])
@@ -197,7 +197,10 @@ def _table(batch: dict[str, Any]) -> tuple[list[str], list[dict[str, Any]]]:
     return ["index", "id", "status", *paths, *metric_keys], rows
 
 
-@router.get("/batches/{batch_id}", responses={404: {"model": ErrorBody}, 200: {"content": {"text/csv": {}}}})
+@router.get(
+    "/batches/{batch_id}",
+    responses={404: {"model": ErrorBody}, 200: {"content": {"application/json": {"schema": {"type": "object"}}, "text/csv": {}}}},
+)
 def get_batch(batch_id: str, service: ServiceDep, format: Annotated[Literal["json", "csv"], Query()] = "json") -> Any:  # noqa: A002
     """Progress, the member run ids and a per-run metrics table (``?format=csv``)."""
     batch = service.store.get_batch(batch_id)
@@ -215,7 +218,7 @@ def get_batch(batch_id: str, service: ServiceDep, format: Annotated[Literal["jso
         batch["search"] = search_report(batch)
     batch["runs"] = [m["id"] for m in batch["members"]]
     batch["table"] = {"columns": columns, "rows": rows}
-    return batch
+    return json_object(batch)
 
 
 @router.delete("/batches/{batch_id}", responses={404: {"model": ErrorBody}})

@@ -6,7 +6,7 @@ import functools
 import re
 from typing import Annotated, Any
 
-from fastapi import Depends, HTTPException, Request
+from fastapi import Depends, HTTPException, Request, Response
 
 from problems import library_names, library_path
 from solvers import ProblemError, apply_overrides, load_problem
@@ -14,6 +14,7 @@ from solvers.spec import ProblemBase, with_variant
 
 from ..config import Settings
 from ..service import RunService
+from ..store import codec
 
 LIBRARY_REF = re.compile(r"^[A-Za-z0-9_.\-]+(:[A-Za-z0-9_.\-]+)?$")
 
@@ -126,3 +127,16 @@ def check_limits(problem: ProblemBase, settings: Settings) -> None:
 
 def problem_json(problem: ProblemBase) -> dict[str, Any]:
     return problem.model_dump(mode="json", exclude_none=True)
+
+
+#: the OpenAPI description of a JSON object answered by ``json_object``
+JSON_OBJECT = {"content": {"application/json": {"schema": {"type": "object"}}}}
+
+
+def json_object(payload: dict[str, Any]) -> Response:
+    """A JSON answer rendered by json.dumps straight away (strict JSON: the store holds
+    nothing else). FastAPI's own rendering of a returned dict walks it with
+    jsonable_encoder first: 13 ms instead of 1 ms for a page of 50 runs, on the interpreter
+    that also feeds the streams, which made GET /api/runs slow under load."""
+    return Response(codec.dumps(payload), media_type="application/json")
+

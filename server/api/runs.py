@@ -10,7 +10,7 @@ from fastapi import APIRouter, Query, Response
 
 from solvers import ProblemError
 
-from .common import NotFound, ServiceDep, SettingsDep, problem_json, resolve_problem
+from .common import JSON_OBJECT, NotFound, ServiceDep, SettingsDep, json_object, problem_json, resolve_problem
 from .schemas import Created, ErrorBody, ParametersRequest, RunRequest
 
 router = APIRouter(tags=["runs"])
@@ -38,7 +38,7 @@ def create_run(body: RunRequest, service: ServiceDep, settings: SettingsDep) -> 
     return Created(id=run_id)
 
 
-@router.get("/runs")
+@router.get("/runs", response_class=Response, responses={200: JSON_OBJECT})
 def list_runs(
     service: ServiceDep,
     status: Annotated[
@@ -48,9 +48,9 @@ def list_runs(
     batch: Annotated[str | None, Query(max_length=64)] = None,
     offset: Annotated[int, Query(ge=0, le=MAX_INDEX)] = 0,
     limit: Annotated[int, Query(ge=1, le=500)] = 50,
-) -> dict[str, Any]:
+) -> Response:
     runs, total = service.store.list_runs(status=status, problem=problem, batch_id=batch, offset=offset, limit=limit)
-    return {"runs": runs, "total": total, "offset": offset, "limit": limit}
+    return json_object({"runs": runs, "total": total, "offset": offset, "limit": limit})
 
 
 def _run_or_404(service: ServiceDep, run_id: str, full: bool = True) -> dict[str, Any]:
@@ -60,10 +60,10 @@ def _run_or_404(service: ServiceDep, run_id: str, full: bool = True) -> dict[str
     return run
 
 
-@router.get("/runs/{run_id}", responses={404: {"model": ErrorBody}})
-def get_run(run_id: str, service: ServiceDep) -> dict[str, Any]:
+@router.get("/runs/{run_id}", response_class=Response, responses={200: JSON_OBJECT, 404: {"model": ErrorBody}})
+def get_run(run_id: str, service: ServiceDep) -> Response:
     """Status, timings, metrics, the exact problem that ran and the package versions."""
-    return _run_or_404(service, run_id)
+    return json_object(_run_or_404(service, run_id))
 
 
 def assemble(run: dict[str, Any], samples: list[dict[str, Any]]) -> dict[str, Any]:
