@@ -219,7 +219,10 @@ SEARCH = {
 def test_kill9_of_the_server_mid_batch_and_mid_search(make_server, tmp_path: Path) -> None:
     data = tmp_path / "data"
     s1 = make_server(data_dir=data)
-    b = httpx.post(f"{s1.url}/api/batches", json=BATCH, timeout=60).json()
+    # members of 3000 steps (about 1.6 s each, 8 on 2 workers): when 2 have finished, the
+    # others are still running or queued at the kill (the 400-step ones could all end first)
+    long_batch = {**BATCH, "overrides": {"simulation.duration": 300.0}}
+    b = httpx.post(f"{s1.url}/api/batches", json=long_batch, timeout=60).json()
     search = httpx.post(f"{s1.url}/api/batches", json=SEARCH, timeout=60).json()
     # wait until some members are done and others are running
     deadline = time.monotonic() + 120
