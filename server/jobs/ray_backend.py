@@ -403,10 +403,10 @@ class RayExecutor:
             if k_first <= last:  # a retry's chunk that overlaps what was forwarded: the slow way
                 from ..store import codec
 
-                samples, created = codec.decode(chunk["encoded"]), chunk["created_at"]
-                keep = [i for i, x in enumerate(samples) if int(x["k"]) > last]
+                payload, keep = codec.from_k(chunk["encoded"], last + 1)
+                created = chunk["created_at"]
                 chunk = {
-                    "encoded": codec.encode([samples[i] for i in keep]),
+                    "encoded": payload,
                     "k_first": last + 1,
                     "k_last": k_last,
                     "created_at": [created[i] for i in keep if i < len(created)],

@@ -80,6 +80,10 @@ def encode(samples: list[dict[str, Any]]) -> bytes:
         buffers.append(buf)
         offset += len(buf)
     meta = [{k: v for k, v in s.items() if k not in arrays} for s in samples]
+    return _pack(arrays, meta, buffers)
+
+
+def _pack(arrays: dict[str, tuple[int, list[int]]], meta: list[dict[str, Any]], buffers: list[bytes]) -> bytes:
     header = zlib.compress(dumps({"arrays": arrays, "meta": meta}).encode())
     return MAGIC + struct.pack("<I", len(header)) + header + b"".join(buffers)
 
@@ -107,9 +111,15 @@ def encode_samples(samples: list[Any]) -> bytes:
         arrays[name] = (offset, list(arr.shape))
         buffers.append(buf)
         offset += len(buf)
-    meta = [s.meta_dict(skip=arrays) for s in samples]
-    header = zlib.compress(dumps({"arrays": arrays, "meta": meta}).encode())
-    return MAGIC + struct.pack("<I", len(header)) + header + b"".join(buffers)
+    return _pack(arrays, [s.meta_dict(skip=arrays) for s in samples], buffers)
+
+
+def from_k(payload: bytes, k: int) -> tuple[bytes, list[int]]:
+    """The chunk without its samples before step ``k`` (a retry's overlap), and the indices
+    of the samples kept."""
+    samples = decode(payload)
+    keep = [i for i, x in enumerate(samples) if int(x["k"]) >= k]
+    return encode([samples[i] for i in keep]), keep
 
 
 def _depth(v: Any) -> int:

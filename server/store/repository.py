@@ -365,8 +365,7 @@ class Store:
             if r is None or k_last < r.n_samples:
                 return 0
             if k_first < r.n_samples:  # a retry's overlap: rare, so the slow way
-                fresh = [x for x in codec.decode(payload) if int(x["k"]) >= r.n_samples]
-                k_first, payload = int(fresh[0]["k"]), codec.encode(fresh)
+                k_first, (payload, _) = r.n_samples, codec.from_k(payload, r.n_samples)
             seq = s.scalar(select(func.count()).where(SampleChunk.run_id == run_id)) or 0
             s.add(SampleChunk(run_id=run_id, seq=int(seq), k_first=k_first, k_last=k_last, payload=payload))
             r.n_samples = k_last + 1
