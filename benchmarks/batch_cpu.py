@@ -34,13 +34,13 @@ def free_port() -> int:
 
 def batch(url: str, n: int) -> None:
     grid = {"controller.weights.input_rates": [[0.05 + 0.001 * i] for i in range(n)]}
-    r = httpx.post(f"{url}/api/batches", json={"problem": "dc_servo", "sweep": {"type": "grid", "grid": grid}}, timeout=120)
-    bid = r.json()["id"]
-    while any(  # the light run counts, as batch_scaling.py polls
-        httpx.get(f"{url}/api/runs", params={"batch": bid, "status": st, "limit": 1}, timeout=30).json()["total"]
-        for st in ("queued", "running")
-    ):
-        time.sleep(0.1)
+    with httpx.Client(base_url=url, timeout=30) as c:  # one keep-alive connection, as batch_scaling.py
+        r = c.post("/api/batches", json={"problem": "dc_servo", "sweep": {"type": "grid", "grid": grid}}, timeout=120)
+        bid = r.json()["id"]
+        while any(  # the light run counts, as batch_scaling.py polls
+            c.get("/api/runs", params={"batch": bid, "status": st, "limit": 1}).json()["total"] for st in ("queued", "running")
+        ):
+            time.sleep(0.1)
 
 
 def cpu(p: psutil.Process) -> float:

@@ -60,29 +60,34 @@ class Server:
             if time.monotonic() > deadline or self.proc.poll() is not None:
                 raise RuntimeError(f"server did not start: see {self.dir}/server.log")
             time.sleep(0.2)
+        # one keep-alive connection for the polls: a new httpx client per request (TLS context,
+        # connection set-up) cost the benchmark 0.3 s of CPU per second of polling, taken
+        # from the two cores the backends are measured on
+        self.client = httpx.Client(base_url=self.url, timeout=30)
 
     def batch(self, n: int, timed_post: bool = False) -> Any:
         """The wall time from the POST until the batch is finished (and the POST's own time)."""
         grid = {"controller.weights.input_rates": [[0.05 + 0.001 * i] for i in range(n)]}
         t0 = time.perf_counter()
-        r = httpx.post(f"{self.url}/api/batches", json={"problem": "dc_servo", "sweep": {"type": "grid", "grid": grid}}, timeout=120)
+        r = self.client.post("/api/batches", json={"problem": "dc_servo", "sweep": {"type": "grid", "grid": grid}}, timeout=120)
         post = time.perf_counter() - t0
         r.raise_for_status()
         bid = r.json()["id"]
         # poll with the light run counts (two COUNT queries), not GET /batches/{id}, whose
         # 200-row metrics table, built 10 times a second, took CPU from the runs measured
         while any(
-            httpx.get(f"{self.url}/api/runs", params={"batch": bid, "status": st, "limit": 1}, timeout=30).json()["total"]
+            self.client.get("/api/runs", params={"batch": bid, "status": st, "limit": 1}).json()["total"]
             for st in ("queued", "running")
         ):
             time.sleep(0.1)
         wall = time.perf_counter() - t0
-        b = httpx.get(f"{self.url}/api/batches/{bid}", timeout=30).json()
+        b = self.client.get(f"/api/batches/{bid}").json()
         if b["counts"] != {"succeeded": n}:
             raise RuntimeError(f"batch not all succeeded: {b['counts']}")
         return (wall, post) if timed_post else wall
 
     def stop(self) -> None:
+        self.client.close()
         self.proc.terminate()
         try:
             self.proc.wait(30)
