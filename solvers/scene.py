@@ -14,8 +14,6 @@ sample. :class:`ScenePoser` gives the ``Sample.poses`` dict:
 from __future__ import annotations
 
 import json
-import threading
-from collections import OrderedDict
 from typing import Any
 
 import casadi as ca
@@ -23,6 +21,7 @@ import numpy as np
 
 from . import expr
 from .errors import ProblemError
+from .memo import IssueMemo
 
 
 def scene_symbols(problem: Any) -> tuple[list[str], list[str], dict[str, float]]:
@@ -120,9 +119,7 @@ def make_poser(problem: Any, states: list[str] | None = None) -> ScenePoser | No
 #: check_scene's answers by what they depend on (the scene, the model, the plant): a batch's
 #: members mostly differ in weights, and compiling the same scene again took 40 % of the
 #: validation of a dc_servo member
-_CHECKED: OrderedDict[str, list[tuple[str, str]]] = OrderedDict()
-_CHECKED_MAX = 64
-_CHECKED_LOCK = threading.Lock()  # the API validates in several threads
+_CHECKED = IssueMemo(64)
 
 
 def check_scene(problem: Any) -> list[tuple[str, str]]:
@@ -134,19 +131,12 @@ def check_scene(problem: Any) -> list[tuple[str, str]]:
         "plant": getattr(getattr(sim, "plant", None), "model_dump", lambda **_: None)(mode="json"),
         "scene": problem.scene.model_dump(mode="json") if problem.scene is not None else None,
     }
-    key = json.dumps(parts, sort_keys=True, default=str)
-    with _CHECKED_LOCK:
-        hit = _CHECKED.get(key)
-        if hit is not None:
-            _CHECKED.move_to_end(key)
-            return list(hit)
-    try:
-        make_poser(problem)
-        issues: list[tuple[str, str]] = []
-    except ProblemError as err:
-        issues = list(err.issues)
-    with _CHECKED_LOCK:
-        _CHECKED[key] = issues
-        while len(_CHECKED) > _CHECKED_MAX:
-            _CHECKED.popitem(last=False)
-    return list(issues)
+
+    def compute() -> list[tuple[str, str]]:
+        try:
+            make_poser(problem)
+        except ProblemError as err:
+            return list(err.issues)
+        return []
+
+    return _CHECKED.get(json.dumps(parts, sort_keys=True, default=str), compute)

@@ -481,3 +481,25 @@ def test_weights_that_would_overflow_the_qp_are_refused():
         apply_overrides(load_problem("dc_servo"), {"controller.weights.outputs": [1e308, 0.0]})
     assert err.value.issues[0][0] == "controller.weights.outputs"
     assert "overflow" in err.value.issues[0][1]
+
+
+def test_kalman_checks_are_remembered_by_all_that_the_filter_reads():
+    """Validation remembers the Kalman filter's check (detectability, its Riccati equation) by
+    the model's matrices, the estimator settings and the output weights: a batch member that
+    changes an input-rate weight reuses it, a new noise setting is checked again, and an
+    undetectable model is refused every time, also when the answer comes from memory."""
+    from solvers.linear import model as model_mod
+
+    pb = load_problem("dc_servo")
+    rates = list(pb.controller.weights.input_rates or [0.1])
+    apply_overrides(pb, {"controller.weights.input_rates": [rates[0] + 0.5]})
+    before = len(model_mod._KALMAN_CHECKED)
+    apply_overrides(pb, {"controller.weights.input_rates": [rates[0] + 0.25]})
+    assert len(model_mod._KALMAN_CHECKED) == before  # the same filter: remembered
+    apply_overrides(pb, {"controller.estimator.measurement_noise": 0.37})
+    assert len(model_mod._KALMAN_CHECKED) == before + 1  # another filter: checked
+    di = load_problem("double_integrator")
+    for _ in range(2):
+        with pytest.raises(ProblemError) as err:
+            apply_overrides(di, {"model.C": [[0.0, 1.0]], "controller.estimator.type": "kalman"})  # x1 unseen
+        assert any(p == "controller.estimator.type" and "detectable" in m for p, m in err.value.issues), err.value.issues

@@ -8,6 +8,7 @@ the model's dimensions; every message names the field path.
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -15,6 +16,7 @@ import numpy as np
 import scipy.linalg
 
 from ..errors import ProblemError
+from ..memo import IssueMemo
 from ..spec import (
     CHECKERS,
     LinearController,
@@ -679,11 +681,32 @@ def _design_checks(problem: LinearProblem, model: DiscreteModel) -> list[tuple[s
         except ProblemError as err:
             issues += err.issues
     if c.estimator.type == "kalman":
-        try:
-            KalmanEstimator(problem, model)
-        except ProblemError as err:
-            issues += err.issues
+
+        def kalman() -> list[tuple[str, str]]:
+            try:
+                KalmanEstimator(problem, model)
+            except ProblemError as err:
+                return list(err.issues)
+            return []
+
+        issues += _KALMAN_CHECKED.get(_kalman_key(problem, model), kalman)
     return issues
+
+
+#: the Kalman filter checks' answers (detectability, the Riccati equation: 75 % of the
+#: validation of a dc_servo batch member) by all that KalmanEstimator reads
+_KALMAN_CHECKED = IssueMemo(64)
+
+
+def _kalman_key(problem: LinearProblem, model: DiscreteModel) -> tuple[object, ...]:
+    arrays = (model.A, model.B, model.C, model.D, model.output_scales, model.input_scales)
+    return (
+        tuple((a.shape, np.asarray(a, float).tobytes()) for a in arrays),
+        tuple(model.measured),
+        tuple(model.mv),
+        problem.controller.estimator.model_dump_json(),
+        json.dumps(problem.controller.weights.outputs),
+    )
 
 
 def _check_options(c: LinearController) -> list[tuple[str, str]]:
