@@ -91,12 +91,23 @@ class RunService:
         self.store.interrupt_unfinished()
 
     # ------------------------------------------------------------------ requests
-    def job(self, run_id: str, problem: dict[str, Any], pace: float | None = None, batch: bool = False) -> dict[str, Any]:
+    def job(
+        self,
+        run_id: str,
+        problem: dict[str, Any],
+        pace: float | None = None,
+        batch: bool = False,
+        validated: Any = None,
+    ) -> dict[str, Any]:
+        """A run's job. ``validated``, the problem object this process validated from
+        ``problem``, travels with it (pickled, 0.2 ms) so that the worker does not validate
+        it again (1.4 ms for dc_servo, more with variants or CasADi expressions)."""
         st = self.settings
         return {
             "id": run_id,
             "kind": "run",
             "problem": problem,
+            "validated": validated,
             # a batch member is seldom followed live: larger chunks, fewer store transactions
             "chunk_interval_s": max(st.chunk_interval_s, st.batch_chunk_interval_s) if batch else st.chunk_interval_s,
             "chunk_samples": max(st.chunk_samples, BATCH_CHUNK_SAMPLES) if batch else st.chunk_samples,
@@ -111,9 +122,10 @@ class RunService:
         overrides: dict[str, Any],
         parent: str | None,
         pace: float | None = None,
+        validated: Any = None,
     ) -> str:
         run_id = self.store.create_run(problem=problem, problem_ref=ref, overrides=overrides, parent=parent)
-        self.executor.submit(self.job(run_id, problem, pace))
+        self.executor.submit(self.job(run_id, problem, pace, validated=validated))
         return run_id
 
     def create_batch(
@@ -122,10 +134,12 @@ class RunService:
         ref: str,
         sweep: dict[str, Any],
         members: list[tuple[dict[str, Any], dict[str, Any]]],
+        validated: list[Any] | None = None,
     ) -> tuple[str, list[str]]:
         batch_id, ids = self.store.create_batch(base=base, sweep=sweep, members=members, problem_ref=ref)
-        for run_id, (problem, _) in zip(ids, members, strict=True):
-            self.executor.submit(self.job(run_id, problem, batch=True))
+        objects = validated if validated is not None else [None] * len(ids)
+        for run_id, (problem, _), obj in zip(ids, members, objects, strict=True):
+            self.executor.submit(self.job(run_id, problem, batch=True, validated=obj))
         return batch_id, ids
 
     def create_analysis(self, problem: dict[str, Any], ref: str, overrides: dict[str, Any], analysis: str) -> str:

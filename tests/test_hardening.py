@@ -190,7 +190,12 @@ def test_kill9_of_a_worker_mid_batch(make_server) -> None:
     # batch members store their samples every 0.5 s by default; the 0.3 s members here would
     # store nothing before they end: chunks of 20 ms, so the victim dies with samples stored
     srv = make_server(env={"MPC_STUDIO_BATCH_CHUNK_INTERVAL_S": "0.02"})
-    b = httpx.post(f"{srv.url}/api/batches", json=BATCH, timeout=60).json()
+    # the victim, member 3, runs 3000 steps (a 400-step member could end before the poll
+    # below sees it running: it did once members stopped being validated twice)
+    members = [{"controller.weights.outputs.0": w} for w in (0.05, 0.1, 0.2, 0.4, 0.8, 1.6, 3.2, 6.4)]
+    members[3]["simulation.duration"] = 300.0
+    kill_batch = {**BATCH, "sweep": {"type": "list", "overrides": members}}
+    b = httpx.post(f"{srv.url}/api/batches", json=kill_batch, timeout=60).json()
     _URL[0] = srv.url
     plain = post_run(srv.url, inline("fault_segv"))  # without the plugin setting: an ordinary dc_servo
     victim = b["runs"][3]

@@ -192,6 +192,22 @@ def test_append_encoded_drops_repeated_k_as_append_samples_does(store: Store) ->
     assert store.get_run(run)["n_samples"] == 5  # type: ignore[index]
 
 
+def test_finish_run_stores_the_last_chunk_in_the_same_transaction(store: Store) -> None:
+    run = new_run(store)
+    store.mark_started(run)
+    store.append_encoded(run, 0, 1, encode([sample(0), sample(1)]))
+    # the last chunk overlaps what is stored (a retry's seam): its fresh part is kept
+    assert store.finish_run(run, "succeeded", metrics={"cost": 2.0}, chunk=(1, 3, encode([sample(k) for k in (1, 2, 3)])))
+    r = store.get_run(run)
+    assert r is not None and r["status"] == "succeeded" and r["n_samples"] == 4 and r["metrics"] == {"cost": 2.0}
+    assert store.read_samples(run) == [sample(k) for k in range(4)]
+    # a run that has already ended keeps its ending and stores no late chunk
+    assert not store.finish_run(run, "failed", error="late", chunk=(4, 4, encode([sample(4)])))
+    assert store.get_run(run)["n_samples"] == 4  # type: ignore[index]
+    assert store.read_samples(run) == [sample(k) for k in range(4)]
+    assert not store.finish_run("no-such-run", "succeeded", chunk=(0, 0, encode([sample(0)])))
+
+
 def test_finish_run_sets_the_status_only_once(store: Store) -> None:
     run = new_run(store)
     store.mark_started(run, info={"ts": 0.1, "bad": math.nan}, versions={"python": "3"})

@@ -73,14 +73,15 @@ def create_batch(body: BatchRequest, service: ServiceDep, settings: SettingsDep)
     if len(sets) > settings.max_batch_runs:
         raise ProblemError(_too_many(len(sets), settings.max_batch_runs), "sweep")
     base_json = problem_json(base)
-    members = []
+    members, validated = [], []
     for i, o in enumerate(sets):
         try:
             problem = member_problem(base, o, settings)
         except ProblemError as err:
             raise ProblemError([(f"sweep.members.{i}.{p}" if p else f"sweep.members.{i}", m) for p, m in err.issues]) from None
         members.append((problem_json(problem), {**body.overrides, **o}))
-    batch_id, ids = service.create_batch(base_json, ref, body.sweep.model_dump(), members)
+        validated.append(problem)
+    batch_id, ids = service.create_batch(base_json, ref, body.sweep.model_dump(), members, validated)
     return BatchCreated(id=batch_id, runs=ids)
 
 

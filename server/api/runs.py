@@ -34,7 +34,7 @@ def create_run(body: RunRequest, service: ServiceDep, settings: SettingsDep) -> 
     if body.parent is not None and not service.store.run_exists(body.parent):
         raise ProblemError(f"no run {body.parent!r}", "parent")
     problem, ref = resolve_problem(body.problem, body.overrides, settings)
-    run_id = service.create_run(problem_json(problem), ref, body.overrides, body.parent, body.pace)
+    run_id = service.create_run(problem_json(problem), ref, body.overrides, body.parent, body.pace, validated=problem)
     return Created(id=run_id)
 
 

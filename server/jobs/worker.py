@@ -5,8 +5,10 @@ slow part of a start), then waits for jobs on its pipe. A run job drives
 ``solvers.iter_closed_loop`` and sends the samples back in chunks (every ``chunk_interval_s``
 or ``chunk_samples`` samples); when the job carries a ``store_url`` (the local executor) the
 worker writes the run's start, each chunk and its end to the store before sending them (see
-_Report). It applies ``update`` messages between steps (live
-retuning), and ends with one ``end`` message. An analysis job (``kind = "analysis"``, issue 7)
+_Report; the last chunk and the end go in one transaction). A run job may carry the problem
+object the server validated (``validated``), which the worker uses instead of validating the
+problem's dict again. It applies ``update`` messages between steps (live retuning; it looks
+for them at most every ``UPDATE_POLL_S``), and ends with one ``end`` message. An analysis job (``kind = "analysis"``, issue 7)
 computes ``solvers.analysis.analyze(problem, analysis)`` and ends with one ``end`` message
 carrying the result; it stores nothing itself (the service stores its start and end).
 Cancellation is done by the supervisor killing
@@ -209,6 +211,39 @@ class _Report:
         chunk_msg = {"encoded": payload, "k_first": k_first, "k_last": k_last, "created_at": created}
         self.conn.send(("samples", self.job_id, chunk_msg, self.store is not None))
 
+    def finish(self, chunk: list[Any], created: list[float], payload: dict[str, Any]) -> None:
+        """The last chunk (possibly empty) and the end: stored in one transaction (a short
+        batch member then costs the store two, its start and this), sent as two messages.
+        If that write fails, the chunk and the end are stored as ``samples`` and ``end``
+        store them, so a full store fails the run as it does there."""
+        if self.store is None or not chunk:
+            if chunk:
+                self.samples(chunk, created)
+            self.end(payload)
+            return
+        from server.store import codec
+
+        encoded = codec.encode_samples(chunk)
+        k_first, k_last = int(chunk[0].k), int(chunk[-1].k)
+        self._orphaned()
+        try:
+            stored = bool(
+                self.store.finish_run(
+                    self.job_id,
+                    payload["status"],
+                    metrics=payload.get("metrics"),
+                    x_final=payload.get("x_final"),
+                    chunk=(k_first, k_last, encoded),
+                )
+            )
+        except Exception:  # e.g. the store is full: the separate writes say what went wrong
+            self.samples(chunk, created)
+            self.end(payload)
+            return
+        chunk_msg = {"encoded": encoded, "k_first": k_first, "k_last": k_last, "created_at": created}
+        self.conn.send(("samples", self.job_id, chunk_msg, True))
+        self.conn.send(("end", self.job_id, {**payload, "stored": stored}))
+
     def end(self, payload: dict[str, Any]) -> None:
         stored = False
         if self.store is not None:
@@ -230,6 +265,9 @@ class _Report:
 
 #: how long a paced run sleeps between looks for live updates
 PACE_SLICE_S = 0.02
+#: the least time between two looks for live updates in the step loop: a look is a system
+#: call, which at every step of a fast run took 3 % of the worker's time
+UPDATE_POLL_S = 0.005
 
 
 def _run_closed_loop(conn: Connection, job: dict[str, Any], report: _Report) -> None:
@@ -240,7 +278,8 @@ def _run_closed_loop(conn: Connection, job: dict[str, Any], report: _Report) -> 
     interval = float(job.get("chunk_interval_s", 0.02))
     max_chunk = int(job.get("chunk_samples", 100))
     pace = job.get("pace")  # simulated seconds per wall-clock second, or None: as fast as it goes
-    problem = load_problem(job["problem"])
+    # the problem object the server validated (see service.job), else validated here
+    problem = job.get("validated") or load_problem(job["problem"])
     ctrl = (_DESIGN[0] if _DESIGN else design)(problem)
     loop = iter_closed_loop(problem, controller=ctrl)
     info = {
@@ -258,15 +297,19 @@ def _run_closed_loop(conn: Connection, job: dict[str, Any], report: _Report) -> 
     created: list[float] = []
     last_send = t0 = time.monotonic()
     k = 0
+    next_look = 0.0
 
     def take_updates() -> None:  # live retuning between steps
+        nonlocal next_look
+        next_look = time.monotonic() + UPDATE_POLL_S
         while conn.poll():
             msg = conn.recv()
             if msg[0] == "update":
                 _apply_update(conn, job_id, ctrl, msg[1], k, k * loop.ts)
 
     while True:
-        take_updates()
+        if time.monotonic() >= next_look:
+            take_updates()
         if pace and k:  # the k-th step starts at k ts / pace of wall time; updates still arrive
             while (wait := t0 + k * loop.ts / pace - time.monotonic()) > 0:
                 time.sleep(min(wait, PACE_SLICE_S))
@@ -283,13 +326,16 @@ def _run_closed_loop(conn: Connection, job: dict[str, Any], report: _Report) -> 
         if len(buf) >= max_chunk or now - last_send >= interval:
             report.samples(buf, created)
             buf, created, last_send = [], [], now
-    if buf:
-        report.samples(buf, created)
     assert loop.x_final is not None
-    traj = Trajectory.from_samples(samples, loop.x_final, loop.names, loop.units, ts=loop.ts)
-    traj.mode = info["mode"]
-    m = metrics(traj, problem)
-    report.end({"status": "succeeded", "metrics": m, "x_final": [float(v) for v in loop.x_final]})
+    try:
+        traj = Trajectory.from_samples(samples, loop.x_final, loop.names, loop.units, ts=loop.ts)
+        traj.mode = info["mode"]
+        m = metrics(traj, problem)
+    except Exception:  # the run fails, its samples are kept
+        if buf:
+            report.samples(buf, created)
+        raise
+    report.finish(buf, created, {"status": "succeeded", "metrics": m, "x_final": [float(v) for v in loop.x_final]})
 
 
 def _apply_update(conn: Connection, job_id: str, ctrl: Any, overrides: dict[str, Any], k: int, t: float) -> None:

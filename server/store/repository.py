@@ -362,14 +362,18 @@ class Store:
         stored."""
         with self.Session.begin() as s:
             r = s.get(Run, run_id, with_for_update=True)
-            if r is None or k_last < r.n_samples:
-                return 0
-            if k_first < r.n_samples:  # a retry's overlap: rare, so the slow way
-                k_first, (payload, _) = r.n_samples, codec.from_k(payload, r.n_samples)
-            seq = s.scalar(select(func.count()).where(SampleChunk.run_id == run_id)) or 0
-            s.add(SampleChunk(run_id=run_id, seq=int(seq), k_first=k_first, k_last=k_last, payload=payload))
-            r.n_samples = k_last + 1
-            return k_last - k_first + 1
+            return 0 if r is None else self._add_chunk(s, r, k_first, k_last, payload)
+
+    @staticmethod
+    def _add_chunk(s: Session, r: Run, k_first: int, k_last: int, payload: bytes) -> int:
+        if k_last < r.n_samples:
+            return 0
+        if k_first < r.n_samples:  # a retry's overlap: rare, so the slow way
+            k_first, (payload, _) = r.n_samples, codec.from_k(payload, r.n_samples)
+        seq = s.scalar(select(func.count()).where(SampleChunk.run_id == r.id)) or 0
+        s.add(SampleChunk(run_id=r.id, seq=int(seq), k_first=k_first, k_last=k_last, payload=payload))
+        r.n_samples = k_last + 1
+        return k_last - k_first + 1
 
     def read_samples(self, run_id: str, from_k: int = 0) -> list[dict[str, Any]]:
         with self.Session() as s:
@@ -401,10 +405,18 @@ class Store:
         error: str | None = None,
         metrics: dict[str, Any] | None = None,
         x_final: list[Any] | None = None,
+        chunk: tuple[int, int, bytes] | None = None,
     ) -> bool:
-        """Set a final status once; a run already finished keeps its first one."""
+        """Set a final status once; a run already finished keeps its first one. ``chunk``
+        (k_first, k_last, payload), the run's last samples, is stored in the same transaction
+        as ``append_encoded`` stores it (and not at all if the run had already ended)."""
         assert status in FINISHED
         with self.Session.begin() as s:
+            if chunk is not None:
+                r = s.get(Run, run_id, with_for_update=True)
+                if r is None or r.status not in ACTIVE:
+                    return False
+                self._add_chunk(s, r, *chunk)
             res = s.execute(
                 update(Run)
                 .where(Run.id == run_id, Run.status.in_(ACTIVE))
