@@ -90,6 +90,26 @@ def test_live_update_and_timeout_on_ray(make_server, ray_head) -> None:
     assert p.status_code in (200, 202), p.text
     done = wait_run(s.url, run_id, timeout=120)
     assert done["status"] == "succeeded" and done["changes"] and done["changes"][0]["overrides"] == {"controller.weights.outputs": [5.0, 0.0]}, done
+    # each busy actor has one job queued behind its running one: members 0 and 1 run (3000
+    # steps each), 2 and 3 wait on the actors, 4 and 5 in the supervisor. A queued one that is
+    # cancelled never runs; one retuned while queued starts with the change at k = 0
+    members = [{"simulation.duration": LONG}, {"simulation.duration": LONG + 0.1}]
+    members += [{"simulation.duration": 20.0 + i} for i in range(4)]
+    r = httpx.post(f"{s.url}/api/batches", json={"problem": "dc_servo:sine", "sweep": {"type": "list", "overrides": members}}, timeout=60)
+    assert r.status_code == 202, r.text
+    batch_id, ids = r.json()["id"], r.json()["runs"]
+    for i in (2, 4):
+        assert httpx.delete(f"{s.url}/api/runs/{ids[i]}", timeout=30).status_code in (200, 202)
+    retune = {"controller.weights.outputs": [3.0, 0.0]}
+    assert httpx.patch(f"{s.url}/api/runs/{ids[3]}/parameters", json={"overrides": retune}, timeout=30).status_code in (200, 202)
+    batch = wait_batch(s.url, batch_id, timeout=300)
+    assert batch["counts"] == {"cancelled": 2, "succeeded": 4}, batch["counts"]
+    for i in (2, 4):
+        run = httpx.get(f"{s.url}/api/runs/{ids[i]}", timeout=30).json()
+        assert run["status"] == "cancelled" and run["n_samples"] == 0 and run["started_at"] is None, run
+    run = httpx.get(f"{s.url}/api/runs/{ids[3]}", timeout=30).json()
+    assert run["changes"] and run["changes"][0]["k"] == 0 and run["changes"][0]["overrides"] == retune, run
+    assert run["status"] == "succeeded" and run["n_samples"] > 100
     # the job timeout (6 s from the job's start) ends a run that takes too long, saying why
     t0 = time.monotonic()
     r = httpx.post(f"{s.url}/api/runs", json={"problem": "dc_servo:sine", "overrides": {"simulation.duration": 20000.0}}, timeout=30)

@@ -11,7 +11,11 @@ and whose ``poll``/``recv`` read live updates from a ``_Mailbox`` actor (checked
 ``POLL_S``, not at every controller step). When the Ray workers can reach the database
 (``settings.ray_store``: a PostgreSQL URL, or the SQLite file of a cluster on this machine)
 the job carries the ``store_url`` and they store each run's start, chunks and end themselves,
-as local workers do; otherwise the service stores what it receives.
+as local workers do; otherwise the service stores what it receives. A task batches its
+messages (see _RayConn): a short batch member makes one outbox call. Each busy actor also
+holds one job queued behind its running one, so that it starts the next job without waiting
+for the supervisor; such a job reads its mailbox before it starts (cancelled meanwhile, it
+ends at once), and goes back to the queue's front if its actor is killed or lost.
 
 One supervisor thread in the API process makes every Ray call (``ray.init``, task
 submission, ``ray.wait``, the outbox reads, ``ray.cancel``); the API threads only put
@@ -52,20 +56,39 @@ IDLE_WAIT_S = 0.5
 RESIZE_S = 5.0
 #: how long a job may wait for its actor to come up before the job timeout starts counting
 STARTUP_S = 120.0
+#: what the mailbox of a job queued on an actor holds once the job is cancelled
+CANCEL = "cancel"
 
 
 class _RayConn:
-    """The worker's pipe, inside a Ray task: messages to the outbox, updates from the mailbox."""
+    """The worker's pipe, inside a Ray task: messages to the outbox, updates from the mailbox.
 
-    def __init__(self, job_id: str, outbox: Any, mailbox: Any, attempt: int = 1) -> None:
-        self.job_id, self.outbox, self.mailbox, self.attempt = job_id, outbox, mailbox, attempt
+    Every actor call costs CPU in the task, the actor and the supervisor, on the cores the
+    runs need, so messages are sent in batches: ``started`` waits for the first chunk of
+    samples (or the end), a chunk goes out when the job's chunk interval has passed since
+    the last put, and ``end``, ``change`` and ``update_error`` go at once. A short batch
+    member makes one put. Updates queued before the job started come with the job (applied
+    before its first step); the mailbox is read at most every ``POLL_S``, the first time
+    ``POLL_S`` after the start."""
+
+    def __init__(self, job: dict[str, Any], outbox: Any, mailbox: Any) -> None:
+        self.job_id, self.outbox, self.mailbox = job["id"], outbox, mailbox
+        self.attempt = int(job.get("attempt", 1))
+        self.flush_s = float(job.get("chunk_interval_s", 0.02))
         self.seq = 0  # the threaded outbox may run one caller's puts out of order: number them
-        self._inbox: deque[Any] = deque()
-        self._next_check = 0.0
+        self._out: list[Any] = []  # tagged messages not yet put
+        self._last_put = time.monotonic()
+        self._inbox: deque[Any] = deque(("update", o) for o in job.get("updates", ()))
+        self._next_check = time.monotonic() + POLL_S
 
     def send(self, msg: Any) -> None:
-        ref = self.outbox.put.remote((self.attempt, self.seq, msg))
+        self._out.append((self.attempt, self.seq, msg))
         self.seq += 1
+        now = time.monotonic()
+        if msg[0] == "started" or (msg[0] == "samples" and now - self._last_put < self.flush_s):
+            return
+        ref = self.outbox.put.remote(self._out)
+        self._out, self._last_put = [], now
         if msg[0] == "end":  # so every message is in the outbox when the task is done
             import ray
 
@@ -76,7 +99,8 @@ class _RayConn:
             import ray
 
             self._next_check = time.monotonic() + POLL_S
-            self._inbox.extend(("update", o) for o in ray.get(self.mailbox.take.remote(self.job_id)))
+            box = ray.get(self.mailbox.take.remote(self.job_id))
+            self._inbox.extend(("update", o) for o in box if o != CANCEL)
         return bool(self._inbox)
 
     def recv(self) -> Any:
@@ -102,9 +126,18 @@ class _Runner:
     def run(self, job: dict[str, Any], outbox: Any, mailbox: Any) -> int:
         import os
 
+        import ray
+
         from .worker import _run_job
 
-        _run_job(_RayConn(job["id"], outbox, mailbox, int(job.get("attempt", 1))), job)  # type: ignore[arg-type]
+        conn = _RayConn(job, outbox, mailbox)
+        if job.get("ahead"):  # queued behind another job: it may have been cancelled meanwhile
+            box = ray.get(mailbox.take.remote(job["id"]))
+            if CANCEL in box:
+                conn.send(("end", job["id"], {"status": "cancelled", "error": "cancelled while queued", "stored": False}))
+                return os.getpid()
+            conn._inbox.extend(("update", o) for o in box)
+        _run_job(conn, job)  # type: ignore[arg-type]
         return os.getpid()
 
 
@@ -116,9 +149,9 @@ class _Outbox:
         self.msgs: list[Any] = []
         self.cv = threading.Condition()
 
-    def put(self, msg: Any) -> None:
+    def put(self, msgs: list[Any]) -> None:
         with self.cv:
-            self.msgs.append(msg)
+            self.msgs.extend(msgs)
             self.cv.notify_all()
 
     def take(self, timeout: float = 0.0) -> list[Any]:
@@ -135,7 +168,7 @@ class _Mailbox:
     def __init__(self) -> None:
         self.boxes: dict[str, list[Any]] = {}
 
-    def put(self, job_id: str, overrides: dict[str, Any]) -> None:
+    def put(self, job_id: str, overrides: dict[str, Any] | str) -> None:
         self.boxes.setdefault(job_id, []).append(overrides)
 
     def take(self, job_id: str) -> list[Any]:
@@ -152,6 +185,8 @@ class _Slot:
     ending: str | None = None  # cancelled | timeout: set when we kill the actor
     next_seq: int = 0  # the running attempt's next message
     reorder: dict[int, Any] = field(default_factory=dict)  # its messages that came early
+    ahead: dict[str, Any] | None = None  # the job queued on the actor behind this one
+    ahead_ref: Any = None
 
 
 class RayExecutor:
@@ -327,6 +362,12 @@ class RayExecutor:
                 return s
         return None
 
+    def _ahead_of(self, job_id: str) -> _Slot | None:
+        for s in self._slots:
+            if s.ahead is not None and s.ahead["id"] == job_id:
+                return s
+        return None
+
     def _handle_commands(self) -> bool:
         busy = False
         while True:
@@ -341,7 +382,11 @@ class RayExecutor:
                 self._pending.append(job)
             elif kind == "cancel":
                 slot = self._slot_of(arg)
-                if slot is None:
+                behind = self._ahead_of(arg)
+                if behind is not None:  # queued on an actor: its task ends at once when it comes
+                    self._mailbox.put.remote(arg, CANCEL)
+                    self._finish(arg, {"status": "cancelled", "error": "cancelled while queued"})
+                elif slot is None:
                     for job in list(self._pending):
                         if job["id"] == arg:
                             self._pending.remove(job)
@@ -351,7 +396,7 @@ class RayExecutor:
                     self._ray.kill(slot.actor)
             elif kind == "update":
                 job_id, overrides = arg
-                if self._slot_of(job_id) is not None:
+                if self._slot_of(job_id) is not None or self._ahead_of(job_id) is not None:
                     self._mailbox.put.remote(job_id, overrides)
                 else:
                     for job in self._pending:
@@ -360,18 +405,43 @@ class RayExecutor:
             elif kind == "stop":
                 self._stopping.set()
 
+    def _take_pending(self) -> dict[str, Any]:
+        job = self._pending.popleft()
+        self._attempts[job["id"]] = job["attempt"] = self._attempts.get(job["id"], 0) + 1
+        return job
+
     def _assign(self) -> None:
+        """Idle actors get a job; then each busy actor gets one more queued behind its running
+        job (Ray runs an actor's tasks in order), so that an actor starts its next job as soon
+        as one ends instead of idling through the round trip of the end message to this loop
+        and the next submission (7 ms a job on 2 CPUs). A job queued that way reads its
+        mailbox before it starts: cancelled meanwhile, it ends at once."""
         for s in self._slots:
             if not self._pending:
                 return
             if s.job is None:
-                job = self._pending.popleft()
-                self._attempts[job["id"]] = job["attempt"] = self._attempts.get(job["id"], 0) + 1
-                for o in job.pop("updates", []):
-                    self._mailbox.put.remote(job["id"], o)
-                s.job, s.started, s.running_since, s.ending = job, time.monotonic(), None, None
-                s.next_seq, s.reorder = 0, {}
-                s.ref = s.actor.run.remote(job, self._outbox, self._mailbox)
+                self._start(s, self._take_pending())
+        for s in self._slots:
+            if not self._pending:
+                return
+            if s.job is not None and s.ahead is None and s.ending is None:
+                job = {**self._take_pending(), "ahead": True}
+                s.ahead, s.ahead_ref = job, s.actor.run.remote(job, self._outbox, self._mailbox)
+
+    def _start(self, s: _Slot, job: dict[str, Any], ref: Any = None) -> None:
+        s.job, s.started, s.running_since, s.ending = job, time.monotonic(), None, None
+        s.next_seq, s.reorder = 0, {}
+        s.ref = ref if ref is not None else s.actor.run.remote(job, self._outbox, self._mailbox)
+
+    def _requeue_ahead(self, s: _Slot) -> None:
+        """The job queued behind a killed or lost actor's job goes back to the queue's front,
+        its attempt not counted (it never ran), unless it was cancelled meanwhile."""
+        job, s.ahead, s.ahead_ref = s.ahead, None, None
+        if job is None:
+            return
+        self._attempts[job["id"]] = self._attempts.get(job["id"], 1) - 1
+        if self.status(job["id"]) in ("queued", "running"):
+            self._pending.appendleft({k: v for k, v in job.items() if k != "ahead"})
 
     def _on_message(self, tagged: tuple[int, int, tuple[Any, ...]]) -> None:
         """Put a task's message back in its order (the attempt's sequence number), then handle
@@ -382,9 +452,11 @@ class RayExecutor:
         if slot is None or slot.ending is not None or slot.job is None or attempt != slot.job.get("attempt"):
             return  # a late message of a job that has ended, is being cancelled, or of a lost attempt
         slot.reorder[seq] = msg
-        while slot.next_seq in slot.reorder and slot.job is not None:
-            self._handle(slot, slot.reorder.pop(slot.next_seq))
+        job = slot.job  # an end hands the slot to the job queued behind: stop there
+        while slot.job is job and slot.next_seq in slot.reorder:
+            msg = slot.reorder.pop(slot.next_seq)
             slot.next_seq += 1
+            self._handle(slot, msg)
 
     def _handle(self, slot: _Slot, msg: tuple[Any, ...]) -> None:
         kind, job_id = msg[0], msg[1]
@@ -418,6 +490,10 @@ class RayExecutor:
         elif kind == "end":
             slot.job, slot.ref = None, None  # the actor is free (its task returns next)
             self._finish(job_id, msg[2])
+            if slot.ahead is not None:  # the job queued behind it starts now
+                job, ref = slot.ahead, slot.ahead_ref
+                slot.ahead, slot.ahead_ref = None, None
+                self._start(slot, job, ref)
 
     def _check_slots(self) -> None:
         now = time.monotonic()
@@ -457,13 +533,14 @@ class RayExecutor:
                 reason = f"{type(err).__name__}: {str(err).splitlines()[0] if str(err) else ''}"
                 lost = True
             ending = s.ending
-            # the actor is dead (killed by us, or lost) or misbehaved: replace it
+            # the actor is dead (killed by us, or lost) or misbehaved: replace it (killed, so that
+            # the job queued behind is not run there too)
             self._slots[i] = _Slot(actor=self._new_actor())
-            if lost:
-                try:
-                    self._ray.kill(s.actor)
-                except Exception:
-                    pass
+            try:
+                self._ray.kill(s.actor)
+            except Exception:
+                pass
+            self._requeue_ahead(s)
             if ending == "cancelled":
                 self._finish(job["id"], {"status": "cancelled", "error": "cancelled by request"})
             elif ending == "timeout":
