@@ -27,7 +27,8 @@ def test_batch_of_40_on_ray_with_a_cancel_and_a_killed_worker(make_server, ray_h
     s = make_server(env={"MPC_STUDIO_EXECUTOR": "ray", "MPC_STUDIO_RAY_ADDRESS": ray_head, "MPC_STUDIO_VISER": "false"})
     assert httpx.get(f"{s.url}/api/health", timeout=30).json()["executor"] == "ray"
     members = [{"controller.weights.input_rates": [0.05 + 0.01 * i]} for i in range(38)]
-    members += [{"simulation.duration": LONG}, {"simulation.duration": LONG + 0.1}]
+    # member 38, cancelled below, runs 30000 steps: it cannot end before the DELETE comes
+    members += [{"simulation.duration": 10 * LONG}, {"simulation.duration": LONG + 0.1}]
     r = httpx.post(f"{s.url}/api/batches", json={"problem": "dc_servo:sine", "sweep": {"type": "list", "overrides": members}}, timeout=60)
     assert r.status_code == 202, r.text
     batch_id, ids = r.json()["id"], r.json()["runs"]
@@ -110,6 +111,9 @@ def test_live_update_and_timeout_on_ray(make_server, ray_head) -> None:
     run = httpx.get(f"{s.url}/api/runs/{ids[3]}", timeout=30).json()
     assert run["changes"] and run["changes"][0]["k"] == 0 and run["changes"][0]["overrides"] == retune, run
     assert run["status"] == "succeeded" and run["n_samples"] > 100
+    # the cancelled queued job ended itself: no actor was killed and replaced for it
+    pids = {httpx.get(f"{s.url}/api/runs/{ids[i]}", timeout=30).json()["info"]["worker_pid"] for i in (0, 1, 3, 5)}
+    assert len(pids) == 2, pids
     # the job timeout (6 s from the job's start) ends a run that takes too long, saying why
     t0 = time.monotonic()
     r = httpx.post(f"{s.url}/api/runs", json={"problem": "dc_servo:sine", "overrides": {"simulation.duration": 20000.0}}, timeout=30)

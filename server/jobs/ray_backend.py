@@ -58,6 +58,9 @@ RESIZE_S = 5.0
 STARTUP_S = 120.0
 #: what the mailbox of a job queued on an actor holds once the job is cancelled
 CANCEL = "cancel"
+#: how long after its task returned a job's end message may still be on its way to the
+#: supervisor (a task does not wait for its last outbox call: 1.4 ms a job)
+END_GRACE_S = 10.0
 
 
 class _RayConn:
@@ -80,6 +83,8 @@ class _RayConn:
         self._last_put = time.monotonic()
         self._inbox: deque[Any] = deque(("update", o) for o in job.get("updates", ()))
         self._next_check = time.monotonic() + POLL_S
+        self._take: Any = None  # the mailbox read in flight
+        self.admission: Any = None  # a queued job's first mailbox read (see admit)
 
     def send(self, msg: Any) -> None:
         self._out.append((self.attempt, self.seq, msg))
@@ -87,20 +92,40 @@ class _RayConn:
         now = time.monotonic()
         if msg[0] == "started" or (msg[0] == "samples" and now - self._last_put < self.flush_s):
             return
-        ref = self.outbox.put.remote(self._out)
+        self.outbox.put.remote(self._out)  # not waited for: the supervisor waits for the end
         self._out, self._last_put = [], now
-        if msg[0] == "end":  # so every message is in the outbox when the task is done
-            import ray
 
-            ray.get(ref)
+    def admit(self) -> bool:
+        """False if the job was cancelled while it was queued on the actor (the worker then
+        ends it before it stores anything); updates sent meanwhile are applied from its first
+        step. Asked after the controller's design, so the read has had that long to come."""
+        if self.admission is None:
+            return True
+        import ray
+
+        box, self.admission = ray.get(self.admission), None
+        if CANCEL in box:
+            return False
+        self._inbox.extend(("update", o) for o in box)
+        return True
 
     def poll(self) -> bool:
-        if not self._inbox and time.monotonic() >= self._next_check:
-            import ray
+        """Never waits: a mailbox read is issued every ``POLL_S`` and its answer taken when it
+        is there (a waiting read cost the task a round trip, 1.5 ms, every ``POLL_S``). Updates
+        whose read comes back after the run's last step are dropped, as a local worker drops
+        an update that reaches it after its job."""
+        if self._inbox:
+            return True
+        import ray
 
+        if self._take is not None:
+            ready, _ = ray.wait([self._take], timeout=0)
+            if ready:
+                box, self._take = ray.get(self._take), None
+                self._inbox.extend(("update", o) for o in box if o != CANCEL)
+        elif time.monotonic() >= self._next_check:
             self._next_check = time.monotonic() + POLL_S
-            box = ray.get(self.mailbox.take.remote(self.job_id))
-            self._inbox.extend(("update", o) for o in box if o != CANCEL)
+            self._take = self.mailbox.take.remote(self.job_id)
         return bool(self._inbox)
 
     def recv(self) -> Any:
@@ -126,17 +151,11 @@ class _Runner:
     def run(self, job: dict[str, Any], outbox: Any, mailbox: Any) -> int:
         import os
 
-        import ray
-
         from .worker import _run_job
 
         conn = _RayConn(job, outbox, mailbox)
-        if job.get("ahead"):  # queued behind another job: it may have been cancelled meanwhile
-            box = ray.get(mailbox.take.remote(job["id"]))
-            if CANCEL in box:
-                conn.send(("end", job["id"], {"status": "cancelled", "error": "cancelled while queued", "stored": False}))
-                return os.getpid()
-            conn._inbox.extend(("update", o) for o in box)
+        if job.get("ahead"):  # queued behind another job: cancelled or retuned meanwhile?
+            conn.admission = mailbox.take.remote(job["id"])  # read while the controller is designed
         _run_job(conn, job)  # type: ignore[arg-type]
         return os.getpid()
 
@@ -187,6 +206,8 @@ class _Slot:
     reorder: dict[int, Any] = field(default_factory=dict)  # its messages that came early
     ahead: dict[str, Any] | None = None  # the job queued on the actor behind this one
     ahead_ref: Any = None
+    ahead_msgs: list[Any] = field(default_factory=list)  # its messages before it took the slot
+    returned: float | None = None  # when the running job's task was seen done, its end not yet
 
 
 class RayExecutor:
@@ -391,7 +412,7 @@ class RayExecutor:
                         if job["id"] == arg:
                             self._pending.remove(job)
                     self._finish(arg, {"status": "cancelled", "error": "cancelled while queued"})
-                elif slot.ending is None:
+                elif slot.ending is None and slot.returned is None:  # (returned: its end is coming)
                     slot.ending = "cancelled"
                     self._ray.kill(slot.actor)
             elif kind == "update":
@@ -429,14 +450,14 @@ class RayExecutor:
                 s.ahead, s.ahead_ref = job, s.actor.run.remote(job, self._outbox, self._mailbox)
 
     def _start(self, s: _Slot, job: dict[str, Any], ref: Any = None) -> None:
-        s.job, s.started, s.running_since, s.ending = job, time.monotonic(), None, None
+        s.job, s.started, s.running_since, s.ending, s.returned = job, time.monotonic(), None, None, None
         s.next_seq, s.reorder = 0, {}
         s.ref = ref if ref is not None else s.actor.run.remote(job, self._outbox, self._mailbox)
 
     def _requeue_ahead(self, s: _Slot) -> None:
         """The job queued behind a killed or lost actor's job goes back to the queue's front,
         its attempt not counted (it never ran), unless it was cancelled meanwhile."""
-        job, s.ahead, s.ahead_ref = s.ahead, None, None
+        job, s.ahead, s.ahead_ref, s.ahead_msgs = s.ahead, None, None, []
         if job is None:
             return
         self._attempts[job["id"]] = self._attempts.get(job["id"], 1) - 1
@@ -449,7 +470,14 @@ class RayExecutor:
         attempt, seq, msg = tagged
         job_id = msg[1]
         slot = self._slot_of(job_id)
-        if slot is None or slot.ending is not None or slot.job is None or attempt != slot.job.get("attempt"):
+        if slot is None:
+            behind = self._ahead_of(job_id)
+            if behind is not None and behind.ahead is not None and attempt == behind.ahead.get("attempt"):
+                # the job queued behind has started before the end of the one before it came
+                # (the tasks do not wait for their outbox calls): kept until it takes the slot
+                behind.ahead_msgs.append(tagged)
+            return
+        if slot.ending is not None or slot.job is None or attempt != slot.job.get("attempt"):
             return  # a late message of a job that has ended, is being cancelled, or of a lost attempt
         slot.reorder[seq] = msg
         job = slot.job  # an end hands the slot to the job queued behind: stop there
@@ -461,6 +489,12 @@ class RayExecutor:
     def _handle(self, slot: _Slot, msg: tuple[Any, ...]) -> None:
         kind, job_id = msg[0], msg[1]
         if kind == "started":
+            if self.status(job_id) not in ("queued", "running"):
+                # cancelled while queued on the actor, but it had started before the mailbox
+                # said so (the end before it was still on its way here): stop it as a running one
+                slot.ending = "cancelled"
+                self._ray.kill(slot.actor)
+                return
             slot.running_since = time.monotonic()
             with self._lock:
                 self._status[job_id] = "running"
@@ -491,16 +525,18 @@ class RayExecutor:
             slot.job, slot.ref = None, None  # the actor is free (its task returns next)
             self._finish(job_id, msg[2])
             if slot.ahead is not None:  # the job queued behind it starts now
-                job, ref = slot.ahead, slot.ahead_ref
-                slot.ahead, slot.ahead_ref = None, None
+                job, ref, early = slot.ahead, slot.ahead_ref, slot.ahead_msgs
+                slot.ahead, slot.ahead_ref, slot.ahead_msgs = None, None, []
                 self._start(slot, job, ref)
+                for tagged in early:
+                    self._on_message(tagged)
 
     def _check_slots(self) -> None:
         now = time.monotonic()
         for s in self._slots:
             # the timeout counts from the job's start; a fresh actor's imports come first
             # (seconds), allowed for up to STARTUP_S
-            if s.job is None or s.ending is not None:
+            if s.job is None or s.ending is not None or s.returned is not None:
                 continue
             late = (
                 (now - s.running_since > self.job_timeout_s)
@@ -510,28 +546,38 @@ class RayExecutor:
             if late:
                 s.ending = "timeout"
                 self._ray.kill(s.actor)
-        refs = [s.ref for s in self._slots if s.ref is not None]
-        if not refs:
-            return
-        done, _ = self._ray.wait(refs, num_returns=len(refs), timeout=0)
-        if not done:
-            return
-        # a finished task's messages are all in the outbox (its end is sent synchronously):
-        # read what the outstanding read got and what came after it, before deciding
-        self._drain(None)
-        self._drain(None)
+        refs = [s.ref for s in self._slots if s.ref is not None and s.returned is None]
+        done, _ = self._ray.wait(refs, num_returns=len(refs), timeout=0) if refs else ([], [])
         done_set = set(done)
+        ended: list[tuple[int, str, str, bool]] = []  # slot, job id, reason, lost
         for i, s in enumerate(self._slots):
-            if s.ref is None or s.ref not in done_set or s.job is None:
+            if s.ref is None or s.job is None:
                 continue
-            job = s.job
+            if s.returned is not None:  # a normal return, its end message still on the way
+                if now - s.returned > END_GRACE_S:
+                    ended.append((i, s.job["id"], "the Ray task ended without reporting an end", False))
+                continue
+            if s.ref not in done_set:
+                continue
             try:
                 self._ray.get(s.ref)
-                reason = "the Ray task ended without reporting an end"
-                lost = False
             except Exception as err:
-                reason = f"{type(err).__name__}: {str(err).splitlines()[0] if str(err) else ''}"
-                lost = True
+                ended.append((i, s.job["id"], f"{type(err).__name__}: {str(err).splitlines()[0] if str(err) else ''}", True))
+                continue
+            if s.ending is None:
+                s.returned = now  # its end comes through the outbox (not waited for by the task)
+            else:
+                ended.append((i, s.job["id"], "", False))
+        if not ended:
+            return
+        # read what the outstanding outbox read got and what came after it, before deciding
+        self._drain(None)
+        self._drain(None)
+        for i, job_id, reason, lost in ended:
+            s = self._slots[i]
+            if s.job is None or s.job["id"] != job_id:
+                continue  # its end came meanwhile
+            job = s.job
             ending = s.ending
             # the actor is dead (killed by us, or lost) or misbehaved: replace it (killed, so that
             # the job queued behind is not run there too)

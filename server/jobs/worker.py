@@ -291,6 +291,10 @@ def _run_closed_loop(conn: Connection, job: dict[str, Any], report: _Report) -> 
     }
     if pace:
         info["pace"] = float(pace)
+    admit = getattr(conn, "admit", None)  # a Ray task queued on its actor (ray_backend._RayConn)
+    if admit is not None and not admit():
+        conn.send(("end", job_id, {"status": "cancelled", "error": "cancelled while queued", "stored": False}))
+        return
     report.started(info, _versions())
     samples: list[Any] = []
     buf: list[Any] = []  # the samples not yet sent
