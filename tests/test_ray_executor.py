@@ -120,3 +120,41 @@ def test_live_update_and_timeout_on_ray(make_server, ray_head) -> None:
     late = wait_run(s.url, r.json()["id"], timeout=120)
     assert late["status"] == "timeout" and "timeout" in (late["error"] or "") and time.monotonic() - t0 < 90, late
     assert 0 < late["n_samples"] < 2_000_000  # it ran, and was stopped long before its end
+
+
+class _Recorder:
+    """Stands in for the outbox actor's handle: ``put.remote(msgs)`` records each call."""
+
+    def __init__(self) -> None:
+        self.calls: list[list] = []
+        self.put = self
+
+    def remote(self, msgs: list) -> None:
+        self.calls.append(list(msgs))
+
+
+def test_a_ray_task_batches_its_messages_and_puts_a_lonely_start_after_its_interval() -> None:
+    from server.jobs.ray_backend import _RayConn
+
+    # a short batch member: no outbox call at all, its messages go back with its return value
+    box = _Recorder()
+    conn = _RayConn({"id": "a", "chunk_interval_s": 0.5}, box, None)
+    conn.send(("started", "a", {}))
+    conn.send(("samples", "a", {"k_first": 0}, True))
+    conn.send(("end", "a", {"status": "succeeded"}))
+    assert box.calls == [] and [m[2][0] for m in conn.unsent()] == ["started", "samples", "end"]
+    # a first step that takes long: the start is put on its own after the chunk interval, so
+    # the job shows running (and its timeout counts) while it computes
+    box = _Recorder()
+    conn = _RayConn({"id": "b", "chunk_interval_s": 0.1}, box, None)
+    conn.send(("started", "b", {}))
+    deadline = time.monotonic() + 5
+    while not box.calls and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert [[m[1:] for m in call] for call in box.calls] == [[(0, ("started", "b", {}))]]
+    # chunks go out at most once per interval, sequence-numbered; the end waits for the return
+    time.sleep(0.12)
+    conn.send(("samples", "b", {"k_first": 0}, True))
+    conn.send(("samples", "b", {"k_first": 1}, True))  # within the interval: kept
+    conn.send(("end", "b", {"status": "succeeded"}))
+    assert [m[1] for m in box.calls[1]] == [1] and [m[1] for m in conn.unsent()] == [2, 3]

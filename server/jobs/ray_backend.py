@@ -80,20 +80,56 @@ class _RayConn:
         self.flush_s = float(job.get("chunk_interval_s", 0.02))
         self.seq = 0  # the threaded outbox may run one caller's puts out of order: number them
         self._out: list[Any] = []  # tagged messages not yet put
+        self._lock = threading.Lock()  # send and the flusher
+        self._started_at: float | None = None  # when a started message began to wait
+        self._done = False
         self._last_put = time.monotonic()
         self._inbox: deque[Any] = deque(("update", o) for o in job.get("updates", ()))
-        self._next_check = time.monotonic() + POLL_S
+        # batch members (chunk interval 0.5 s) look for updates as often as they send samples
+        self.poll_s = max(POLL_S, self.flush_s)
+        self._next_check = time.monotonic() + self.poll_s
         self._take: Any = None  # the mailbox read in flight
         self.admission: Any = None  # a queued job's first mailbox read (see admit)
 
     def send(self, msg: Any) -> None:
-        self._out.append((self.attempt, self.seq, msg))
-        self.seq += 1
-        now = time.monotonic()
-        if msg[0] == "started" or (msg[0] == "samples" and now - self._last_put < self.flush_s):
-            return
+        with self._lock:
+            self._out.append((self.attempt, self.seq, msg))
+            self.seq += 1
+            now = time.monotonic()
+            if msg[0] == "end":  # goes back with the task's return value (see unsent)
+                return
+            if msg[0] == "started":
+                # sent with the first chunk, or by the flusher after flush_s if none comes (a
+                # first step that hangs must still show the job running, for its timeout)
+                self._started_at = now
+                _Flusher.watch(self)
+                return
+            if msg[0] == "samples" and now - self._last_put < self.flush_s:
+                return
+            self._put(now)
+
+    def _put(self, now: float) -> None:
         self.outbox.put.remote(self._out)  # not waited for: the supervisor waits for the end
-        self._out, self._last_put = [], now
+        self._out, self._last_put, self._started_at = [], now, None
+
+    def flush_stale(self, now: float) -> bool:
+        """Put a ``started`` that has waited ``flush_s`` for company; True when done with."""
+        with self._lock:
+            if self._started_at is None or self._done:
+                return True
+            if now - self._started_at < self.flush_s:
+                return False
+            if self._out and self._out[-1][2][0] != "end":
+                self._put(now)
+            self._started_at = None
+            return True
+
+    def unsent(self) -> list[Any]:
+        """The messages not put yet (the end among them): the task returns them."""
+        with self._lock:
+            self._done = True
+            out, self._out = self._out, []
+            return out
 
     def admit(self) -> bool:
         """False if the job was cancelled while it was queued on the actor (the worker then
@@ -124,12 +160,41 @@ class _RayConn:
                 box, self._take = ray.get(self._take), None
                 self._inbox.extend(("update", o) for o in box if o != CANCEL)
         elif time.monotonic() >= self._next_check:
-            self._next_check = time.monotonic() + POLL_S
+            self._next_check = time.monotonic() + self.poll_s
             self._take = self.mailbox.take.remote(self.job_id)
         return bool(self._inbox)
 
     def recv(self) -> Any:
         return self._inbox.popleft()
+
+
+class _Flusher:
+    """One thread per actor process that puts a task's buffered ``started`` once it has waited
+    the job's chunk interval (a thread per job cost 1 ms of each short job)."""
+
+    _conns: list[_RayConn] = []
+    _lock = threading.Lock()
+    _thread: threading.Thread | None = None
+
+    @classmethod
+    def watch(cls, conn: _RayConn) -> None:
+        with cls._lock:
+            cls._conns.append(conn)
+            if cls._thread is None:
+                cls._thread = threading.Thread(target=cls._loop, name="mpc-studio-flusher", daemon=True)
+                cls._thread.start()
+
+    @classmethod
+    def _loop(cls) -> None:
+        while True:
+            time.sleep(0.05)
+            now = time.monotonic()
+            with cls._lock:
+                conns = list(cls._conns)
+            done = [c for c in conns if c.flush_stale(now)]
+            if done:
+                with cls._lock:
+                    cls._conns = [c for c in cls._conns if c not in done]
 
 
 class _Runner:
@@ -148,7 +213,9 @@ class _Runner:
 
         return os.getpid()
 
-    def run(self, job: dict[str, Any], outbox: Any, mailbox: Any) -> int:
+    def run(self, job: dict[str, Any], outbox: Any, mailbox: Any) -> tuple[int, list[Any]]:
+        """One job; returns the process id and the job's last messages (its end among them),
+        which need no outbox call (a short batch member makes none)."""
         import os
 
         from .worker import _run_job
@@ -157,7 +224,7 @@ class _Runner:
         if job.get("ahead"):  # queued behind another job: cancelled or retuned meanwhile?
             conn.admission = mailbox.take.remote(job["id"])  # read while the controller is designed
         _run_job(conn, job)  # type: ignore[arg-type]
-        return os.getpid()
+        return os.getpid(), conn.unsent()
 
 
 class _Outbox:
@@ -347,7 +414,10 @@ class RayExecutor:
                 self._wake.wait(IDLE_WAIT_S)
                 self._wake.clear()
                 continue
-            self._drain(IDLE_S if not busy else 0.0)
+            if not busy:  # wait for a message or a task's return, whichever comes first
+                refs = [s.ref for s in self._slots if s.ref is not None and s.returned is None]
+                self._ray.wait([self._take, *refs], num_returns=1, timeout=IDLE_S)
+            self._drain(0.0)
             self._check_slots()
         for s in self._slots:
             try:
@@ -559,15 +629,19 @@ class RayExecutor:
                 continue
             if s.ref not in done_set:
                 continue
+            job_id = s.job["id"]
             try:
-                self._ray.get(s.ref)
+                _, last = self._ray.get(s.ref)
             except Exception as err:
-                ended.append((i, s.job["id"], f"{type(err).__name__}: {str(err).splitlines()[0] if str(err) else ''}", True))
+                ended.append((i, job_id, f"{type(err).__name__}: {str(err).splitlines()[0] if str(err) else ''}", True))
                 continue
-            if s.ending is None:
-                s.returned = now  # its end comes through the outbox (not waited for by the task)
-            else:
-                ended.append((i, s.job["id"], "", False))
+            if s.ending is not None:
+                ended.append((i, job_id, "", False))
+                continue
+            for tagged in last:  # its last messages; the end hands the slot on
+                self._on_message(tagged)
+            if s.job is not None and s.job["id"] == job_id:
+                s.returned = now  # messages it put before are still on their way
         if not ended:
             return
         # read what the outstanding outbox read got and what came after it, before deciding
