@@ -7,15 +7,19 @@ once (a fresh Ray worker spends seconds importing CasADi and the solvers, and Ra
 that stay idle for 10 s), as the local executor keeps warm processes. Each job is one actor
 task (``_Runner.run``) running the local worker's own job code (server.jobs.worker._run_job)
 with a connection object whose ``send`` puts the worker's messages into an ``_Outbox`` actor
-and whose ``poll``/``recv`` read live updates from a ``_Mailbox`` actor (checked at most every
-``POLL_S``, not at every controller step). When the Ray workers can reach the database
+(the last ones come back with the task's return value) and whose ``poll``/``recv`` read live
+updates from a ``_Mailbox`` actor (checked at most every ``POLL_S``, not at every controller
+step). When the Ray workers can reach the database
 (``settings.ray_store``: a PostgreSQL URL, or the SQLite file of a cluster on this machine)
 the job carries the ``store_url`` and they store each run's start, chunks and end themselves,
 as local workers do; otherwise the service stores what it receives. A task batches its
-messages (see _RayConn): a short batch member makes one outbox call. Each busy actor also
+messages (see _RayConn): a short batch member makes no outbox call. Each busy actor also
 holds one job queued behind its running one, so that it starts the next job without waiting
-for the supervisor; such a job reads its mailbox before it starts (cancelled meanwhile, it
-ends at once), and goes back to the queue's front if its actor is killed or lost.
+for the supervisor; such a job reads its mailbox during its controller's design (cancelled
+meanwhile, it ends before it stores anything), and goes back to the queue's front if its
+actor is killed or lost. A task does not wait for its outbox calls: the supervisor keeps a
+queued job's early messages until it takes the slot, and waits up to ``END_GRACE_S`` for
+messages that a returned task put before its end.
 
 One supervisor thread in the API process makes every Ray call (``ray.init``, task
 submission, ``ray.wait``, the outbox reads, ``ray.cancel``); the API threads only put
@@ -68,11 +72,13 @@ class _RayConn:
 
     Every actor call costs CPU in the task, the actor and the supervisor, on the cores the
     runs need, so messages are sent in batches: ``started`` waits for the first chunk of
-    samples (or the end), a chunk goes out when the job's chunk interval has passed since
-    the last put, and ``end``, ``change`` and ``update_error`` go at once. A short batch
-    member makes one put. Updates queued before the job started come with the job (applied
-    before its first step); the mailbox is read at most every ``POLL_S``, the first time
-    ``POLL_S`` after the start."""
+    samples (or, through the flusher, the chunk interval), a chunk goes out when the job's
+    chunk interval has passed since the last put, ``change`` and ``update_error`` go at
+    once, and the end and whatever is still unsent go back with the task's return value
+    (``unsent``): a short batch member makes no outbox call. Updates queued before the job
+    started come with the job (applied before its first step); the mailbox is read at most
+    every ``poll_s`` (``POLL_S``, or the chunk interval of a batch member) and never waited
+    for, the first time ``poll_s`` after the start."""
 
     def __init__(self, job: dict[str, Any], outbox: Any, mailbox: Any) -> None:
         self.job_id, self.outbox, self.mailbox = job["id"], outbox, mailbox
