@@ -114,6 +114,16 @@ def test_live_update_and_timeout_on_ray(make_server, ray_head) -> None:
     # the cancelled queued job ended itself: no actor was killed and replaced for it
     pids = {httpx.get(f"{s.url}/api/runs/{ids[i]}", timeout=30).json()["info"]["worker_pid"] for i in (0, 1, 3, 5)}
     assert len(pids) == 2, pids
+    # a job queued behind a long one is taken back for an actor that has gone idle: member 2
+    # waits behind member 0 (30000 steps) and still ends while member 0 runs
+    members = [{"simulation.duration": 10 * LONG}] + [{"simulation.duration": 20.0 + i} for i in range(5)]
+    r = httpx.post(f"{s.url}/api/batches", json={"problem": "dc_servo:sine", "sweep": {"type": "list", "overrides": members}}, timeout=60)
+    batch_id, ids = r.json()["id"], r.json()["runs"]
+    moved = wait_run(s.url, ids[2], timeout=120)
+    assert moved["status"] == "succeeded", moved
+    assert httpx.get(f"{s.url}/api/runs/{ids[0]}", timeout=30).json()["status"] == "running"
+    assert httpx.delete(f"{s.url}/api/runs/{ids[0]}", timeout=30).status_code in (200, 202)
+    assert wait_batch(s.url, batch_id, timeout=120)["counts"] == {"cancelled": 1, "succeeded": 5}
     # the job timeout (6 s from the job's start) ends a run that takes too long, saying why
     t0 = time.monotonic()
     r = httpx.post(f"{s.url}/api/runs", json={"problem": "dc_servo:sine", "overrides": {"simulation.duration": 20000.0}}, timeout=30)

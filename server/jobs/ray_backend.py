@@ -15,8 +15,9 @@ the job carries the ``store_url`` and they store each run's start, chunks and en
 as local workers do; otherwise the service stores what it receives. A task batches its
 messages (see _RayConn): a short batch member makes no outbox call. Each busy actor also
 holds one job queued behind its running one, so that it starts the next job without waiting
-for the supervisor; such a job reads its mailbox during its controller's design (cancelled
-meanwhile, it ends before it stores anything), and goes back to the queue's front if its
+for the supervisor; such a job claims itself in the mailbox during its controller's design,
+and until then the supervisor may revoke it (a cancel, or an idle actor that takes it over:
+a revoked job ends before it stores anything); it goes back to the queue's front if its
 actor is killed or lost. A task does not wait for its outbox calls: the supervisor keeps a
 queued job's early messages until it takes the slot, and waits up to ``END_GRACE_S`` for
 messages that a returned task put before its end.
@@ -60,8 +61,9 @@ IDLE_WAIT_S = 0.5
 RESIZE_S = 5.0
 #: how long a job may wait for its actor to come up before the job timeout starts counting
 STARTUP_S = 120.0
-#: what the mailbox of a job queued on an actor holds once the job is cancelled
-CANCEL = "cancel"
+#: how many started jobs the mailbox remembers (a revoke only ever asks about a job queued
+#: moments ago)
+CLAIMS_KEPT = 10_000
 #: how long after its task returned a job's end message may still be on its way to the
 #: supervisor (a task does not wait for its last outbox call: 1.4 ms a job)
 END_GRACE_S = 10.0
@@ -145,8 +147,8 @@ class _RayConn:
             return True
         import ray
 
-        box, self.admission = ray.get(self.admission), None
-        if CANCEL in box:
+        (ok, box), self.admission = ray.get(self.admission), None
+        if not ok:  # revoked: cancelled, or moved to an actor that was idle
             return False
         self._inbox.extend(("update", o) for o in box)
         return True
@@ -164,7 +166,7 @@ class _RayConn:
             ready, _ = ray.wait([self._take], timeout=0)
             if ready:
                 box, self._take = ray.get(self._take), None
-                self._inbox.extend(("update", o) for o in box if o != CANCEL)
+                self._inbox.extend(("update", o) for o in box)
         elif time.monotonic() >= self._next_check:
             self._next_check = time.monotonic() + self.poll_s
             self._take = self.mailbox.take.remote(self.job_id)
@@ -227,8 +229,8 @@ class _Runner:
         from .worker import _run_job
 
         conn = _RayConn(job, outbox, mailbox)
-        if job.get("ahead"):  # queued behind another job: cancelled or retuned meanwhile?
-            conn.admission = mailbox.take.remote(job["id"])  # read while the controller is designed
+        if job.get("ahead"):  # queued behind another job: revoked or retuned meanwhile?
+            conn.admission = mailbox.claim.remote(job["id"])  # read while the controller is designed
         _run_job(conn, job)  # type: ignore[arg-type]
         return os.getpid(), conn.unsent()
 
@@ -255,10 +257,34 @@ class _Outbox:
 
 
 class _Mailbox:
-    """Actor: live updates per job, taken by the job's task."""
+    """Actor: live updates per job, taken by the job's task; and the claims of jobs queued on
+    an actor. Such a job claims itself when it starts, and the supervisor may revoke it
+    before that (a cancel, or a move to an idle actor). The actor runs one call at a time, so
+    exactly one of the two wins, and a revoked job never runs."""
 
     def __init__(self) -> None:
         self.boxes: dict[str, list[Any]] = {}
+        self.claimed: deque[str] = deque()
+        self.claimed_set: set[str] = set()
+        self.revoked: set[str] = set()
+
+    def claim(self, job_id: str) -> tuple[bool, list[Any]]:
+        """(False, []) if revoked; else (True, the job's updates so far)."""
+        if job_id in self.revoked:
+            self.revoked.discard(job_id)
+            return False, []
+        self.claimed.append(job_id)
+        self.claimed_set.add(job_id)
+        while len(self.claimed) > CLAIMS_KEPT:
+            self.claimed_set.discard(self.claimed.popleft())
+        return True, self.boxes.pop(job_id, [])
+
+    def revoke(self, job_id: str) -> tuple[bool, list[Any]]:
+        """(True, the job's updates) if it had not claimed itself yet; it then never runs."""
+        if job_id in self.claimed_set:
+            return False, []
+        self.revoked.add(job_id)
+        return True, self.boxes.pop(job_id, [])
 
     def put(self, job_id: str, overrides: dict[str, Any] | str) -> None:
         self.boxes.setdefault(job_id, []).append(overrides)
@@ -280,6 +306,7 @@ class _Slot:
     ahead: dict[str, Any] | None = None  # the job queued on the actor behind this one
     ahead_ref: Any = None
     ahead_msgs: list[Any] = field(default_factory=list)  # its messages before it took the slot
+    ahead_claimed: bool = False  # a revoke found it started (its slot comes with the end before)
     returned: float | None = None  # when the running job's task was seen done, its end not yet
 
 
@@ -308,6 +335,7 @@ class RayExecutor:
         self._pending: deque[dict[str, Any]] = deque()
         self._slots: list[_Slot] = []
         self._attempts: dict[str, int] = {}
+        self._cancel_on_start: set[str] = set()  # cancelled while it took over from the job before
         self._max_k: dict[str, int] = {}
         self.connected = threading.Event()
         self.error: str | None = None
@@ -480,9 +508,12 @@ class RayExecutor:
             elif kind == "cancel":
                 slot = self._slot_of(arg)
                 behind = self._ahead_of(arg)
-                if behind is not None:  # queued on an actor: its task ends at once when it comes
-                    self._mailbox.put.remote(arg, CANCEL)
-                    self._finish(arg, {"status": "cancelled", "error": "cancelled while queued"})
+                if behind is not None:  # queued on an actor: revoked, or stopped once it has the slot
+                    if self._revoke(behind) is not None:
+                        self._finish(arg, {"status": "cancelled", "error": "cancelled while queued"})
+                    else:
+                        self._cancel_on_start.add(arg)
+                        self._finish(arg, {"status": "cancelled", "error": "cancelled by request"})
                 elif slot is None:
                     for job in list(self._pending):
                         if job["id"] == arg:
@@ -511,29 +542,63 @@ class RayExecutor:
         """Idle actors get a job; then each busy actor gets one more queued behind its running
         job (Ray runs an actor's tasks in order), so that an actor starts its next job as soon
         as one ends instead of idling through the round trip of the end message to this loop
-        and the next submission (7 ms a job on 2 CPUs). A job queued that way reads its
-        mailbox before it starts: cancelled meanwhile, it ends at once."""
+        and the next submission (7 ms a job on 2 CPUs). A job queued that way claims itself in
+        the mailbox when it starts; until then it can be revoked: for a cancel, or for an actor
+        that is idle while the job waits behind a long one."""
         for s in self._slots:
             if not self._pending:
-                return
+                break
             if s.job is None:
                 self._start(s, self._take_pending())
         for s in self._slots:
             if not self._pending:
-                return
+                break
             if s.job is not None and s.ahead is None and s.ending is None:
                 job = {**self._take_pending(), "ahead": True}
                 s.ahead, s.ahead_ref = job, s.actor.run.remote(job, self._outbox, self._mailbox)
+        if self._pending:
+            return
+        # an idle actor takes a job queued behind a running one elsewhere (which may be long)
+        for idle in [s for s in self._slots if s.job is None]:
+            donor = next((s for s in self._slots if s.ahead is not None and not s.ahead_claimed), None)
+            if donor is None:
+                return
+            moved = self._revoke(donor)
+            if moved is not None:
+                self._attempts[moved["id"]] = moved["attempt"] = self._attempts.get(moved["id"], 0) + 1
+                self._start(idle, moved)
+
+    def _revoke(self, s: _Slot) -> dict[str, Any] | None:
+        """Take back the job queued on ``s``'s actor if it has not started (a blocking mailbox
+        call, in this thread only): the job, its updates added, with its attempt not counted;
+        None if it has started (it takes the slot when the end before it comes)."""
+        assert s.ahead is not None
+        try:
+            ok, updates = self._ray.get(self._mailbox.revoke.remote(s.ahead["id"]), timeout=10)
+        except Exception:
+            ok, updates = False, []
+        if not ok:
+            s.ahead_claimed = True
+            return None
+        job = {k: v for k, v in s.ahead.items() if k != "ahead"}
+        job["updates"] = [*job.get("updates", []), *updates]
+        self._attempts[job["id"]] = self._attempts.get(job["id"], 1) - 1
+        s.ahead, s.ahead_ref, s.ahead_msgs = None, None, []
+        return job
 
     def _start(self, s: _Slot, job: dict[str, Any], ref: Any = None) -> None:
         s.job, s.started, s.running_since, s.ending, s.returned = job, time.monotonic(), None, None, None
         s.next_seq, s.reorder = 0, {}
         s.ref = ref if ref is not None else s.actor.run.remote(job, self._outbox, self._mailbox)
+        if job["id"] in self._cancel_on_start:  # cancelled after it had claimed itself
+            self._cancel_on_start.discard(job["id"])
+            s.ending = "cancelled"
+            self._ray.kill(s.actor)
 
     def _requeue_ahead(self, s: _Slot) -> None:
         """The job queued behind a killed or lost actor's job goes back to the queue's front,
         its attempt not counted (it never ran), unless it was cancelled meanwhile."""
-        job, s.ahead, s.ahead_ref, s.ahead_msgs = s.ahead, None, None, []
+        job, s.ahead, s.ahead_ref, s.ahead_msgs, s.ahead_claimed = s.ahead, None, None, [], False
         if job is None:
             return
         self._attempts[job["id"]] = self._attempts.get(job["id"], 1) - 1
@@ -602,7 +667,7 @@ class RayExecutor:
             self._finish(job_id, msg[2])
             if slot.ahead is not None:  # the job queued behind it starts now
                 job, ref, early = slot.ahead, slot.ahead_ref, slot.ahead_msgs
-                slot.ahead, slot.ahead_ref, slot.ahead_msgs = None, None, []
+                slot.ahead, slot.ahead_ref, slot.ahead_msgs, slot.ahead_claimed = None, None, [], False
                 self._start(slot, job, ref)
                 for tagged in early:
                     self._on_message(tagged)
