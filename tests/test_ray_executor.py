@@ -121,7 +121,8 @@ def test_live_update_and_timeout_on_ray(make_server, ray_head) -> None:
     batch_id, ids = r.json()["id"], r.json()["runs"]
     moved = wait_run(s.url, ids[2], timeout=120)
     assert moved["status"] == "succeeded", moved
-    assert httpx.get(f"{s.url}/api/runs/{ids[0]}", timeout=30).json()["status"] == "running"
+    # member 0 has not ended (its start may still be on its way: batch members report every 0.5 s)
+    assert httpx.get(f"{s.url}/api/runs/{ids[0]}", timeout=30).json()["status"] in ("queued", "running")
     assert httpx.delete(f"{s.url}/api/runs/{ids[0]}", timeout=30).status_code in (200, 202)
     assert wait_batch(s.url, batch_id, timeout=120)["counts"] == {"cancelled": 1, "succeeded": 5}
     # the job timeout (6 s from the job's start) ends a run that takes too long, saying why
