@@ -37,9 +37,5 @@ class IssueMemo:
                 self._items.popitem(last=False)
         return list(issues)
 
-    def clear(self) -> None:
-        with self._lock:
-            self._items.clear()
-
     def __len__(self) -> int:
         return len(self._items)

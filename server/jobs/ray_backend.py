@@ -286,7 +286,7 @@ class _Mailbox:
         self.revoked.add(job_id)
         return True, self.boxes.pop(job_id, [])
 
-    def put(self, job_id: str, overrides: dict[str, Any] | str) -> None:
+    def put(self, job_id: str, overrides: dict[str, Any]) -> None:
         self.boxes.setdefault(job_id, []).append(overrides)
 
     def take(self, job_id: str) -> list[Any]:

@@ -198,66 +198,64 @@ class _Report:
             ("started", self.job_id, {"info": info, "versions": versions, "pid": os.getpid(), "stored": stored})
         )
 
-    def samples(self, chunk: list[Any], created: list[float]) -> None:
-        """One chunk of samples, encoded once (server.store.codec): stored, then sent as
-        bytes that the API decodes only when someone follows the run."""
+    @staticmethod
+    def _encode(chunk: list[Any], created: list[float]) -> dict[str, Any]:
+        """A chunk's message: the samples encoded once (server.store.codec), which the API
+        decodes only when someone follows the run."""
         from server.store import codec
 
-        payload = codec.encode_samples(chunk)
         k_first, k_last = int(chunk[0].k), int(chunk[-1].k)
+        return {"encoded": codec.encode_samples(chunk), "k_first": k_first, "k_last": k_last, "created_at": created}
+
+    def samples(self, chunk: list[Any], created: list[float], msg: dict[str, Any] | None = None) -> None:
+        """One chunk of samples: stored, then sent."""
+        msg = msg or self._encode(chunk, created)
         if self.store is not None:
             self._orphaned()
-            self.store.append_encoded(self.job_id, k_first, k_last, payload)
-        chunk_msg = {"encoded": payload, "k_first": k_first, "k_last": k_last, "created_at": created}
-        self.conn.send(("samples", self.job_id, chunk_msg, self.store is not None))
+            self.store.append_encoded(self.job_id, msg["k_first"], msg["k_last"], msg["encoded"])
+        self.conn.send(("samples", self.job_id, msg, self.store is not None))
+
+    def _store_end(self, payload: dict[str, Any], chunk: dict[str, Any] | None = None) -> bool:
+        """The ending (and ``chunk``, a last chunk's message, in the same transaction); False
+        if the run had already ended (the stored ending stands)."""
+        assert self.store is not None
+        self._orphaned()
+        return bool(
+            self.store.finish_run(
+                self.job_id,
+                payload["status"],
+                error=payload.get("error"),
+                metrics=payload.get("metrics"),
+                x_final=payload.get("x_final"),
+                chunk=None if chunk is None else (chunk["k_first"], chunk["k_last"], chunk["encoded"]),
+            )
+        )
 
     def finish(self, chunk: list[Any], created: list[float], payload: dict[str, Any]) -> None:
         """The last chunk (possibly empty) and the end: stored in one transaction (a short
         batch member then costs the store two, its start and this), sent as two messages.
         If that write fails, the chunk and the end are stored as ``samples`` and ``end``
         store them, so a full store fails the run as it does there."""
-        if self.store is None or not chunk:
-            if chunk:
-                self.samples(chunk, created)
+        msg = self._encode(chunk, created) if chunk else None
+        if self.store is None or msg is None:
+            if msg is not None:
+                self.samples(chunk, created, msg)
             self.end(payload)
             return
-        from server.store import codec
-
-        encoded = codec.encode_samples(chunk)
-        k_first, k_last = int(chunk[0].k), int(chunk[-1].k)
-        self._orphaned()
         try:
-            stored = bool(
-                self.store.finish_run(
-                    self.job_id,
-                    payload["status"],
-                    metrics=payload.get("metrics"),
-                    x_final=payload.get("x_final"),
-                    chunk=(k_first, k_last, encoded),
-                )
-            )
+            stored = self._store_end(payload, msg)
         except Exception:  # e.g. the store is full: the separate writes say what went wrong
-            self.samples(chunk, created)
+            self.samples(chunk, created, msg)
             self.end(payload)
             return
-        chunk_msg = {"encoded": encoded, "k_first": k_first, "k_last": k_last, "created_at": created}
-        self.conn.send(("samples", self.job_id, chunk_msg, True))
+        self.conn.send(("samples", self.job_id, msg, True))
         self.conn.send(("end", self.job_id, {**payload, "stored": stored}))
 
     def end(self, payload: dict[str, Any]) -> None:
         stored = False
         if self.store is not None:
-            self._orphaned()
-            try:  # False if the run had already ended (the stored ending stands)
-                stored = bool(
-                    self.store.finish_run(
-                        self.job_id,
-                        payload["status"],
-                        error=payload.get("error"),
-                        metrics=payload.get("metrics"),
-                        x_final=payload.get("x_final"),
-                    )
-                )
+            try:
+                stored = self._store_end(payload)
             except Exception:  # e.g. metrics the store cannot serialize: the service decides
                 stored = False
         self.conn.send(("end", self.job_id, {**payload, "stored": stored}))
