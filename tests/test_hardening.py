@@ -153,7 +153,10 @@ def test_a_hanging_and_a_segfaulting_solver(make_server) -> None:
     _URL[0] = srv.url
     hung = post_run(srv.url, inline("fault_hang"))
     ok = post_run(srv.url, {"problem": "dc_servo"})  # on the other worker meanwhile
-    run = wait_run(srv.url, hung, until=lambda r: r["status"] == "running" and r["n_samples"] >= 100, timeout=30)
+    # samples go out every 20 ms: how many precede the hang at step 151 depends on the
+    # machine's speed (94 once the steps got faster), so wait for the first ones only
+    run = wait_run(srv.url, hung, until=lambda r: r["status"] == "running" and r["n_samples"] > 0, timeout=30)
+    seen = run["n_samples"]
     pid = run["info"]["worker_pid"]
     deadline = time.monotonic() + 20  # it computes up to step 150, then blocks in pause()
     while psutil.Process(pid).status() not in (psutil.STATUS_SLEEPING, psutil.STATUS_DISK_SLEEP):
@@ -163,7 +166,7 @@ def test_a_hanging_and_a_segfaulting_solver(make_server) -> None:
     run = wait_run(srv.url, hung, timeout=30)
     ended_after = time.monotonic() - t0
     assert run["status"] == "timeout" and "3 s" in run["error"], run
-    assert 100 <= run["n_samples"] <= 150  # the chunks sent before the hang are kept
+    assert seen <= run["n_samples"] <= 150  # the chunks sent before the hang are kept
     assert wait_run(srv.url, ok)["status"] == "succeeded"
     assert not psutil.pid_exists(pid) or psutil.Process(pid).status() == psutil.STATUS_ZOMBIE
     record("hanging solver", {"timeout_s": 3, "ended_after_s": round(ended_after, 2), "samples_kept": run["n_samples"], "status": run["status"]})
